@@ -1,0 +1,60 @@
+# Every target bootstraps .venv and a release build of abot_core on first use; later runs reuse
+# them and rebuild only what changed.
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+DEPS := $(VENV)/.deps-stamp
+BUILD := $(VENV)/.build-stamp
+RUST_SRC := $(shell find crates -path '*/fuzz' -prune -o \( -name '*.rs' -o -name Cargo.toml \) -print) \
+            Cargo.toml Cargo.lock pyproject.toml
+export VIRTUAL_ENV := $(abspath $(VENV))
+export PATH := $(abspath $(VENV))/bin:$(PATH)
+export PYO3_PYTHON := $(abspath $(PY))
+
+.PHONY: help demo test test-rust test-python bench lint fuzz clean
+
+help: ## list the targets
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
+
+$(PY):
+	python3 -m venv $(VENV)
+
+$(DEPS): requirements.txt | $(PY)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	touch $@
+
+$(BUILD): $(DEPS) $(RUST_SRC)
+	maturin develop --release --quiet
+	touch $@
+
+demo: $(BUILD) ## the main job: a Panda joint trajectory to end-effector deltas, checked against Pinocchio
+	$(PY) -m abot demo
+
+test: test-rust test-python ## cargo tests of the workspace, then pytest
+
+test-rust: $(DEPS)
+	cargo test --workspace --release --exclude abot-py
+
+test-python: $(BUILD)
+	$(PY) -m pytest -q
+
+bench: $(BUILD) ## peer benchmarks (Python) and criterion benches (Rust)
+	$(PY) benches/bench_kinematics.py
+	cargo bench -p abot-kinematics
+
+lint: $(BUILD) ## rustfmt, clippy, ruff, mypy stubtest
+	cargo fmt --all --check
+	cargo clippy --workspace --all-targets -- -D warnings
+	ruff check python tests benches
+	$(PY) -m mypy.stubtest abot_core --allowlist stubtest-allowlist.txt
+
+FUZZ_SECONDS ?= 60
+fuzz: ## fuzz the URDF parser with cargo-fuzz for FUZZ_SECONDS (installs cargo-fuzz)
+	command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
+	cd crates/abot-kinematics/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run urdf_parse -- \
+	    -max_total_time=$(FUZZ_SECONDS) corpus/urdf_parse
+
+clean: ## remove build outputs and the virtual environment
+	cargo clean
+	rm -rf $(VENV)

@@ -1,0 +1,185 @@
+//! Serial kinematic chains from a URDF and their batched forward kinematics.
+
+use crate::error::{Fault, KinError, Result};
+use crate::parallel::map_items;
+use crate::rotation::{add3, orthogonal_quat, quat_canonical, scale3, Mat3, Vec3};
+use crate::urdf::{mat_mul, mat_vec, JointKind, Pose, Urdf};
+use std::collections::HashMap;
+
+#[derive(Debug, Clone, PartialEq)]
+enum Motion {
+    /// `R(q) = R_o + sin q · A + (1 − cos q) · B` with `A = R_o [u]×`, `B = R_o [u]×²`.
+    Revolute { a: Mat3, b: Mat3 },
+    /// `p(q) = p_o + q · R_o u`.
+    Prismatic { dir: Vec3 },
+}
+
+/// One movable joint with the fixed transform that precedes it folded in.
+#[derive(Debug, Clone, PartialEq)]
+struct Segment {
+    pre: Pose,
+    motion: Motion,
+}
+
+/// The joints from a base link to a tip link, ready for forward kinematics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chain {
+    segments: Vec<Segment>,
+    /// Fixed transform from the last movable joint to the tip (and the tcp offset, if any).
+    tip: Pose,
+    /// Names of the movable joints, base to tip.
+    pub joint_names: Vec<String>,
+    /// `(lower, upper)` per movable joint; continuous joints are `(−∞, ∞)`.
+    pub limits: Vec<(f64, f64)>,
+    /// The base link's name.
+    pub base_link: String,
+    /// The tip link's name.
+    pub tip_link: String,
+}
+
+fn skew(u: Vec3) -> Mat3 {
+    [[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]]
+}
+
+impl Chain {
+    /// Builds the chain from `base_link` to `tip_link`, optionally followed by a fixed `tcp`
+    /// offset given as URDF-style `(xyz, rpy)`.
+    pub fn new(urdf: &Urdf, base_link: &str, tip_link: &str, tcp: Option<(Vec3, Vec3)>) -> Result<Self> {
+        let err = |element: String, message: String| KinError::Urdf {
+            source_name: urdf.source_name.clone(),
+            element,
+            message,
+        };
+        for (role, link) in [("base_link", base_link), ("tip_link", tip_link)] {
+            if !urdf.links.iter().any(|l| l == link) {
+                let known = urdf.links.iter().map(|l| format!("{l:?}")).collect::<Vec<_>>().join(", ");
+                return Err(err(format!("{role} {link:?}"), format!("no such link; the links are {known}")));
+            }
+        }
+        let parent_of: HashMap<&str, usize> =
+            urdf.joints.iter().enumerate().map(|(i, j)| (j.child.as_str(), i)).collect();
+        let mut path = Vec::new();
+        let mut link = tip_link;
+        while link != base_link {
+            let Some(&j) = parent_of.get(link) else {
+                return Err(err(
+                    format!("tip_link {tip_link:?}"),
+                    format!("not connected to base_link {base_link:?}: walking up from the tip ends at the root link {link:?}"),
+                ));
+            };
+            if path.len() > urdf.joints.len() {
+                return Err(err(format!("link {link:?}"), "the joints form a cycle".into()));
+            }
+            path.push(j);
+            link = &urdf.joints[j].parent;
+        }
+        path.reverse();
+
+        let mut segments = Vec::new();
+        let (mut joint_names, mut limits) = (Vec::new(), Vec::new());
+        let mut acc = Pose::IDENTITY;
+        for &ji in &path {
+            let j = &urdf.joints[ji];
+            let here = format!("joint {:?} (line {})", j.name, j.line);
+            acc = acc.then(&j.origin);
+            let motion = match j.kind {
+                JointKind::Fixed => continue,
+                JointKind::Floating | JointKind::Planar => {
+                    return Err(err(here, format!("{:?} joints cannot be part of a serial chain", j.kind).to_lowercase()));
+                }
+                _ if j.mimic => {
+                    return Err(err(here, "mimic joints on the chain are not supported".into()));
+                }
+                JointKind::Revolute | JointKind::Continuous => {
+                    let k = skew(j.axis);
+                    let a = mat_mul(&acc.r, &k);
+                    Motion::Revolute { a, b: mat_mul(&a, &k) }
+                }
+                JointKind::Prismatic => Motion::Prismatic { dir: mat_vec(&acc.r, j.axis) },
+            };
+            segments.push(Segment { pre: acc, motion });
+            joint_names.push(j.name.clone());
+            limits.push(j.limit.unwrap_or((f64::NEG_INFINITY, f64::INFINITY)));
+            acc = Pose::IDENTITY;
+        }
+        if let Some((xyz, rpy)) = tcp {
+            if !xyz.iter().chain(&rpy).all(|v| v.is_finite()) {
+                return Err(KinError::shape("tcp", "xyz and rpy must be finite"));
+            }
+            acc = acc.then(&Pose::from_xyz_rpy(xyz, rpy));
+        }
+        Ok(Self { segments, tip: acc, joint_names, limits, base_link: base_link.into(), tip_link: tip_link.into() })
+    }
+
+    /// Number of movable joints.
+    #[must_use]
+    pub fn dof(&self) -> usize {
+        self.segments.len()
+    }
+
+    /// Pose of the tip in the base frame for one joint vector (`q.len() == dof`, finite).
+    #[must_use]
+    pub fn fk_one(&self, q: &[f64]) -> Pose {
+        let mut r: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let mut p: Vec3 = [0.0; 3];
+        for (seg, &qi) in self.segments.iter().zip(q) {
+            let (m, off) = match &seg.motion {
+                Motion::Revolute { a, b } => {
+                    let (s, c) = qi.sin_cos();
+                    let v = 1.0 - c;
+                    let m: Mat3 = std::array::from_fn(|i| {
+                        std::array::from_fn(|k| seg.pre.r[i][k] + s * a[i][k] + v * b[i][k])
+                    });
+                    (m, seg.pre.p)
+                }
+                Motion::Prismatic { dir } => (seg.pre.r, add3(seg.pre.p, scale3(*dir, qi))),
+            };
+            p = add3(p, mat_vec(&r, off));
+            r = mat_mul(&r, &m);
+        }
+        p = add3(p, mat_vec(&r, self.tip.p));
+        r = mat_mul(&r, &self.tip.r);
+        Pose { r, p }
+    }
+
+    fn map_q(&self, q: &[f64], n: usize, width: usize, f: impl Fn(&Pose, &mut [f64]) + Sync) -> Result<Vec<f64>> {
+        let d = self.dof();
+        if q.len() != n * d {
+            return Err(KinError::shape("q", format!("expected {n} x {d} joint values, got {}", q.len())));
+        }
+        map_items(n, width, |i, o| {
+            let qi = &q[i * d..(i + 1) * d];
+            if let Some(component) = qi.iter().position(|v| !v.is_finite()) {
+                return Err(Fault::NonFinite { component, value: qi[component] });
+            }
+            f(&self.fk_one(qi), o);
+            Ok(())
+        })
+        .map_err(crate::rotation::item_err("q"))
+    }
+
+    /// Homogeneous transforms (`n·16` values, row-major 4×4) for `n` joint vectors.
+    pub fn fk(&self, q: &[f64], n: usize) -> Result<Vec<f64>> {
+        self.map_q(q, n, 16, |t, o| {
+            for i in 0..3 {
+                o[4 * i..4 * i + 3].copy_from_slice(&t.r[i]);
+                o[4 * i + 3] = t.p[i];
+            }
+            o[15] = 1.0;
+        })
+    }
+
+    /// Positions (`n·3`) and canonical quaternions `[x, y, z, w]` (`n·4`) for `n` joint vectors.
+    pub fn fk_pos_quat(&self, q: &[f64], n: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+        let both = self.map_q(q, n, 7, |t, o| {
+            o[..3].copy_from_slice(&t.p);
+            o[3..].copy_from_slice(&quat_canonical(orthogonal_quat(&t.r)));
+        })?;
+        let (mut pos, mut quat) = (Vec::with_capacity(both.len() * 3 / 7), Vec::with_capacity(both.len() * 4 / 7));
+        for item in both.chunks_exact(7) {
+            pos.extend_from_slice(&item[..3]);
+            quat.extend_from_slice(&item[3..]);
+        }
+        Ok((pos, quat))
+    }
+}

@@ -1,0 +1,132 @@
+//! `abot_core.rotation`: conversions between rotation representations.
+
+use crate::array::{join, output, Input};
+use crate::error::to_py;
+use abot_kinematics::rotation::{convert, EulerSeq, Repr};
+use pyo3::prelude::*;
+
+/// Trailing dims of one rotation in `repr`.
+pub fn tail(repr: Repr) -> Vec<usize> {
+    match repr {
+        Repr::Matrix => vec![3, 3],
+        r => vec![r.width()],
+    }
+}
+
+pub fn parse_repr(name: &str) -> PyResult<Repr> {
+    Repr::parse(name).map_err(|e| to_py(e, &[]))
+}
+
+fn run<'py>(
+    py: Python<'py>,
+    arg: &'static str,
+    x: &Bound<'py, PyAny>,
+    src: Repr,
+    dst: Repr,
+) -> PyResult<Bound<'py, PyAny>> {
+    let x = Input::extract(arg, x)?;
+    let lead = x.lead(&tail(src), &describe(src))?;
+    let values = x.values();
+    let out = py.detach(|| convert(arg, &values, src, dst)).map_err(|e| to_py(e, &[(arg, &lead)]))?;
+    output(py, out, &join(&lead, &tail(dst)), x.is_f32())
+}
+
+fn describe(r: Repr) -> String {
+    match r {
+        Repr::Rotvec => "rotation vectors".into(),
+        Repr::QuatXyzw | Repr::QuatWxyz => "quaternions".into(),
+        Repr::Matrix => "rotation matrices".into(),
+        Repr::Rot6d => "6-D rotations".into(),
+        Repr::Euler(_) => "Euler angles".into(),
+    }
+}
+
+fn quat(scalar_first: bool) -> Repr {
+    if scalar_first { Repr::QuatWxyz } else { Repr::QuatXyzw }
+}
+
+fn euler(seq: &str) -> PyResult<Repr> {
+    Ok(Repr::Euler(EulerSeq::parse(seq).map_err(|e| to_py(e, &[]))?))
+}
+
+/// Rotation vectors (..., 3) of quaternions (..., 4); normalises, θ ∈ [0, π]. Copies.
+#[pyfunction]
+#[pyo3(signature = (q, *, scalar_first = false))]
+pub fn quat_to_rotvec<'py>(py: Python<'py>, q: &Bound<'py, PyAny>, scalar_first: bool) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "q", q, quat(scalar_first), Repr::Rotvec)
+}
+
+/// Unit quaternions (..., 4) of rotation vectors (..., 3), scalar last unless `scalar_first`.
+#[pyfunction]
+#[pyo3(signature = (r, *, scalar_first = false))]
+pub fn rotvec_to_quat<'py>(py: Python<'py>, r: &Bound<'py, PyAny>, scalar_first: bool) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "r", r, Repr::Rotvec, quat(scalar_first))
+}
+
+/// Rotation vectors (..., 3) of rotation matrices (..., 3, 3); non-orthonormal matrices are
+/// projected onto the nearest rotation (as scipy 1.17), det <= 0 is an error.
+#[pyfunction]
+pub fn matrix_to_rotvec<'py>(py: Python<'py>, m: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "m", m, Repr::Matrix, Repr::Rotvec)
+}
+
+/// Rotation matrices (..., 3, 3) of rotation vectors (..., 3).
+#[pyfunction]
+pub fn rotvec_to_matrix<'py>(py: Python<'py>, r: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "r", r, Repr::Rotvec, Repr::Matrix)
+}
+
+/// Rotation vectors (..., 3) of Euler angles (..., 3) in radians; `seq` as scipy
+/// (lower case extrinsic, upper case intrinsic).
+#[pyfunction]
+pub fn euler_to_rotvec<'py>(py: Python<'py>, e: &Bound<'py, PyAny>, seq: &str) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "e", e, euler(seq)?, Repr::Rotvec)
+}
+
+/// Euler angles (..., 3) in radians of rotation vectors (..., 3); `seq` as scipy. At exact
+/// gimbal lock the third angle is 0 (scipy's convention), without a warning.
+#[pyfunction]
+pub fn rotvec_to_euler<'py>(py: Python<'py>, r: &Bound<'py, PyAny>, seq: &str) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "r", r, Repr::Rotvec, euler(seq)?)
+}
+
+/// Rotation vectors (..., 3) of 6-D rotations (..., 6) = [R[:, 0], R[:, 1]], orthonormalised by
+/// Gram–Schmidt.
+#[pyfunction]
+pub fn rot6d_to_rotvec<'py>(py: Python<'py>, x: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "x", x, Repr::Rot6d, Repr::Rotvec)
+}
+
+/// 6-D rotations (..., 6) = [R[:, 0], R[:, 1]] of rotation vectors (..., 3).
+#[pyfunction]
+pub fn rotvec_to_rot6d<'py>(py: Python<'py>, r: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "r", r, Repr::Rotvec, Repr::Rot6d)
+}
+
+/// Rotation vectors (..., 3) of rotations given in `repr`: "rotvec", "quat_xyzw", "quat_wxyz",
+/// "matrix" (..., 3, 3), "rot6d" or "euler_<seq>".
+#[pyfunction]
+#[pyo3(name = "to_rotvec")]
+pub fn to_rotvec_py<'py>(py: Python<'py>, x: &Bound<'py, PyAny>, repr: &str) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "x", x, parse_repr(repr)?, Repr::Rotvec)
+}
+
+/// Rotations in `repr` (see `to_rotvec`) of rotation vectors (..., 3).
+#[pyfunction]
+pub fn from_rotvec<'py>(py: Python<'py>, r: &Bound<'py, PyAny>, repr: &str) -> PyResult<Bound<'py, PyAny>> {
+    run(py, "r", r, Repr::Rotvec, parse_repr(repr)?)
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(quat_to_rotvec, m)?)?;
+    m.add_function(wrap_pyfunction!(rotvec_to_quat, m)?)?;
+    m.add_function(wrap_pyfunction!(matrix_to_rotvec, m)?)?;
+    m.add_function(wrap_pyfunction!(rotvec_to_matrix, m)?)?;
+    m.add_function(wrap_pyfunction!(euler_to_rotvec, m)?)?;
+    m.add_function(wrap_pyfunction!(rotvec_to_euler, m)?)?;
+    m.add_function(wrap_pyfunction!(rot6d_to_rotvec, m)?)?;
+    m.add_function(wrap_pyfunction!(rotvec_to_rot6d, m)?)?;
+    m.add_function(wrap_pyfunction!(to_rotvec_py, m)?)?;
+    m.add_function(wrap_pyfunction!(from_rotvec, m)?)?;
+    Ok(())
+}

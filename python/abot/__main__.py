@@ -1,0 +1,3 @@
+from abot.cli import main
+
+raise SystemExit(main())
