@@ -56,7 +56,8 @@ pub(crate) fn norm3(v: Vec3) -> f64 {
     if m == 0.0 {
         return 0.0;
     }
-    let s = scale3(v, 1.0 / m);
+    // Divide rather than multiply by 1/m: 1/m overflows for subnormal m.
+    let s = v.map(|x| x / m);
     m * dot3(s, s).sqrt()
 }
 
@@ -379,14 +380,14 @@ pub fn rot6d_to_matrix(x: &[f64]) -> Result<Mat3, Fault> {
     if n1 == 0.0 {
         return Err(Fault::Degenerate6d { why: "the first column is zero" });
     }
-    let b1 = scale3(a1, 1.0 / n1);
+    let b1 = a1.map(|x| x / n1);
     let u = sub3(a2, scale3(b1, dot3(b1, a2)));
     let n2 = norm3(u);
     // Below this the direction of u is rounding noise, not information.
     if n2 <= 1e-12 * norm3(a2) || n2 == 0.0 {
         return Err(Fault::Degenerate6d { why: "the second column is zero or parallel to the first" });
     }
-    let b2 = scale3(u, 1.0 / n2);
+    let b2 = u.map(|x| x / n2);
     let b3 = cross(b1, b2);
     Ok([[b1[0], b2[0], b3[0]], [b1[1], b2[1], b3[1]], [b1[2], b2[2], b3[2]]])
 }

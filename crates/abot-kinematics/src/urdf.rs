@@ -4,7 +4,7 @@
 //! Every error names the document and the element (with its line).
 
 use crate::error::{KinError, Result};
-use crate::rotation::{euler_to_quat, norm3, quat_to_matrix, scale3, EulerSeq, Mat3, Vec3};
+use crate::rotation::{euler_to_quat, norm3, quat_to_matrix, EulerSeq, Mat3, Vec3};
 use std::collections::HashMap;
 
 /// A rigid transform `x ↦ r·x + p`.
@@ -188,7 +188,7 @@ impl Ctx<'_> {
             if n == 0.0 {
                 return Err(self.err(&here, "<axis> is the zero vector"));
             }
-            axis = scale3(axis, 1.0 / n);
+            axis = axis.map(|x| x / n);
         }
         let limit = if matches!(kind, JointKind::Revolute | JointKind::Prismatic) {
             let el = child_el("limit").ok_or_else(|| {
@@ -279,5 +279,22 @@ impl Urdf {
             }
         }
         Ok(Self { source_name: source_name.to_owned(), links, joints })
+    }
+}
+
+/// What the fuzz target runs on each input: parse, then build chains between some link pairs
+/// and evaluate them. Public so the regular tests can replay the fuzz corpus.
+#[doc(hidden)]
+pub fn fuzz_one(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    let Ok(urdf) = Urdf::parse(text, "<fuzz>") else { return };
+    let links = &urdf.links;
+    for base in links.iter().take(4) {
+        for tip in links.iter().rev().take(4) {
+            if let Ok(chain) = crate::Chain::new(&urdf, base, tip, None) {
+                let q = vec![0.5; chain.dof()];
+                let _ = chain.fk(&q, 1);
+            }
+        }
     }
 }
