@@ -127,7 +127,7 @@ def test_pose_shape_mismatches():
 
 def test_joint_vectors_of_the_wrong_length_and_nan():
     chain = Chain.from_urdf(ARM, "base", "tip")
-    with pytest.raises(ValueError, match=r"q: expected shape \(\.\.\., 2\) for the 2 joints \["j1", "j2"\], got \(5, 3\)"):
+    with pytest.raises(ValueError, match=r'q: expected shape \(\.\.\., 2\) for the 2 joints \["j1", "j2"\], got \(5, 3\)'):
         chain.fk(np.zeros((5, 3)))
     q = np.zeros((3, 2))
     q[1, 1] = np.nan
