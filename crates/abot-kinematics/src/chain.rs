@@ -44,7 +44,12 @@ fn skew(u: Vec3) -> Mat3 {
 impl Chain {
     /// Builds the chain from `base_link` to `tip_link`, optionally followed by a fixed `tcp`
     /// offset given as URDF-style `(xyz, rpy)`.
-    pub fn new(urdf: &Urdf, base_link: &str, tip_link: &str, tcp: Option<(Vec3, Vec3)>) -> Result<Self> {
+    pub fn new(
+        urdf: &Urdf,
+        base_link: &str,
+        tip_link: &str,
+        tcp: Option<(Vec3, Vec3)>,
+    ) -> Result<Self> {
         let err = |element: String, message: String| KinError::Urdf {
             source_name: urdf.source_name.clone(),
             element,
@@ -52,12 +57,24 @@ impl Chain {
         };
         for (role, link) in [("base_link", base_link), ("tip_link", tip_link)] {
             if !urdf.links.iter().any(|l| l == link) {
-                let known = urdf.links.iter().map(|l| format!("{l:?}")).collect::<Vec<_>>().join(", ");
-                return Err(err(format!("{role} {link:?}"), format!("no such link; the links are {known}")));
+                let known = urdf
+                    .links
+                    .iter()
+                    .map(|l| format!("{l:?}"))
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                return Err(err(
+                    format!("{role} {link:?}"),
+                    format!("no such link; the links are {known}"),
+                ));
             }
         }
-        let parent_of: HashMap<&str, usize> =
-            urdf.joints.iter().enumerate().map(|(i, j)| (j.child.as_str(), i)).collect();
+        let parent_of: HashMap<&str, usize> = urdf
+            .joints
+            .iter()
+            .enumerate()
+            .map(|(i, j)| (j.child.as_str(), i))
+            .collect();
         let mut path = Vec::new();
         let mut link = tip_link;
         while link != base_link {
@@ -68,7 +85,10 @@ impl Chain {
                 ));
             };
             if path.len() > urdf.joints.len() {
-                return Err(err(format!("link {link:?}"), "the joints form a cycle".into()));
+                return Err(err(
+                    format!("link {link:?}"),
+                    "the joints form a cycle".into(),
+                ));
             }
             path.push(j);
             link = &urdf.joints[j].parent;
@@ -85,17 +105,29 @@ impl Chain {
             let motion = match j.kind {
                 JointKind::Fixed => continue,
                 JointKind::Floating | JointKind::Planar => {
-                    return Err(err(here, format!("{:?} joints cannot be part of a serial chain", j.kind).to_lowercase()));
+                    return Err(err(
+                        here,
+                        format!("{:?} joints cannot be part of a serial chain", j.kind)
+                            .to_lowercase(),
+                    ));
                 }
                 _ if j.mimic => {
-                    return Err(err(here, "mimic joints on the chain are not supported".into()));
+                    return Err(err(
+                        here,
+                        "mimic joints on the chain are not supported".into(),
+                    ));
                 }
                 JointKind::Revolute | JointKind::Continuous => {
                     let k = skew(j.axis);
                     let a = mat_mul(&acc.r, &k);
-                    Motion::Revolute { a, b: mat_mul(&a, &k) }
+                    Motion::Revolute {
+                        a,
+                        b: mat_mul(&a, &k),
+                    }
                 }
-                JointKind::Prismatic => Motion::Prismatic { dir: mat_vec(&acc.r, j.axis) },
+                JointKind::Prismatic => Motion::Prismatic {
+                    dir: mat_vec(&acc.r, j.axis),
+                },
             };
             segments.push(Segment { pre: acc, motion });
             joint_names.push(j.name.clone());
@@ -108,7 +140,14 @@ impl Chain {
             }
             acc = acc.then(&Pose::from_xyz_rpy(xyz, rpy));
         }
-        Ok(Self { segments, tip: acc, joint_names, limits, base_link: base_link.into(), tip_link: tip_link.into() })
+        Ok(Self {
+            segments,
+            tip: acc,
+            joint_names,
+            limits,
+            base_link: base_link.into(),
+            tip_link: tip_link.into(),
+        })
     }
 
     /// Number of movable joints.
@@ -142,15 +181,27 @@ impl Chain {
         Pose { r, p }
     }
 
-    fn map_q(&self, q: &[f64], n: usize, width: usize, f: impl Fn(&Pose, &mut [f64]) + Sync) -> Result<Vec<f64>> {
+    fn map_q(
+        &self,
+        q: &[f64],
+        n: usize,
+        width: usize,
+        f: impl Fn(&Pose, &mut [f64]) + Sync,
+    ) -> Result<Vec<f64>> {
         let d = self.dof();
         if q.len() != n * d {
-            return Err(KinError::shape("q", format!("expected {n} x {d} joint values, got {}", q.len())));
+            return Err(KinError::shape(
+                "q",
+                format!("expected {n} x {d} joint values, got {}", q.len()),
+            ));
         }
         map_items(n, width, |i, o| {
             let qi = &q[i * d..(i + 1) * d];
             if let Some(component) = qi.iter().position(|v| !v.is_finite()) {
-                return Err(Fault::NonFinite { component, value: qi[component] });
+                return Err(Fault::NonFinite {
+                    component,
+                    value: qi[component],
+                });
             }
             f(&self.fk_one(qi), o);
             Ok(())
@@ -175,7 +226,10 @@ impl Chain {
             o[..3].copy_from_slice(&t.p);
             o[3..].copy_from_slice(&quat_canonical(orthogonal_quat(&t.r)));
         })?;
-        let (mut pos, mut quat) = (Vec::with_capacity(both.len() * 3 / 7), Vec::with_capacity(both.len() * 4 / 7));
+        let (mut pos, mut quat) = (
+            Vec::with_capacity(both.len() * 3 / 7),
+            Vec::with_capacity(both.len() * 4 / 7),
+        );
         for item in both.chunks_exact(7) {
             pos.extend_from_slice(&item[..3]);
             quat.extend_from_slice(&item[3..]);

@@ -92,6 +92,9 @@ pub type Result<T, E = KinError> = std::result::Result<T, E>;
 
 impl KinError {
     pub(crate) fn shape(arg: &'static str, message: impl Into<String>) -> Self {
-        Self::Shape { arg, message: message.into() }
+        Self::Shape {
+            arg,
+            message: message.into(),
+        }
     }
 }

@@ -28,7 +28,11 @@ impl Frame {
         match s {
             "ee" => Ok(Self::Ee),
             "base" => Ok(Self::Base),
-            _ => Err(KinError::UnknownOption { arg, value: s.to_owned(), expected: "'ee' or 'base'" }),
+            _ => Err(KinError::UnknownOption {
+                arg,
+                value: s.to_owned(),
+                expected: "'ee' or 'base'",
+            }),
         }
     }
 }
@@ -61,7 +65,10 @@ fn check_len(arg: &'static str, x: &[f64], want: usize, what: &str) -> Result<()
     if x.len() == want {
         Ok(())
     } else {
-        Err(KinError::shape(arg, format!("expected {want} values ({what}), got {}", x.len())))
+        Err(KinError::shape(
+            arg,
+            format!("expected {want} values ({what}), got {}", x.len()),
+        ))
     }
 }
 
@@ -72,7 +79,10 @@ fn check_finite_items(arg: &'static str, x: &[f64], width: usize) -> Result<()> 
         Some(at) => Err(KinError::Item {
             arg,
             index: at / width,
-            fault: Fault::NonFinite { component: at % width, value: x[at] },
+            fault: Fault::NonFinite {
+                component: at % width,
+                value: x[at],
+            },
         }),
     }
 }
@@ -100,13 +110,34 @@ pub fn delta_eef(
     mode: Mode,
 ) -> Result<Vec<f64>> {
     if t == 0 {
-        return Err(KinError::shape("pos", "a trajectory needs at least one pose (T >= 1)"));
+        return Err(KinError::shape(
+            "pos",
+            "a trajectory needs at least one pose (T >= 1)",
+        ));
     }
     check_len("pos", pos, batch * t * 3, "batch x T x 3")?;
-    check_len("rot", rot, batch * t * repr.width(), "batch x T x rotation width")?;
+    check_len(
+        "rot",
+        rot,
+        batch * t * repr.width(),
+        "batch x T x rotation width",
+    )?;
     check_finite_items("pos", pos, 3)?;
-    let q = to_quats("rot", rot, repr)?;
     let steps = t - 1;
+    let w = repr.width();
+    // Quaternions and rotation vectors convert in a few ns: convert both ends of each pair on
+    // the fly. Costlier representations are converted once into a buffer first.
+    let (q, qw, qrepr) = match repr {
+        Repr::QuatXyzw | Repr::QuatWxyz | Repr::Rotvec if steps > 0 => {
+            (std::borrow::Cow::Borrowed(rot), w, repr)
+        }
+        _ => (
+            std::borrow::Cow::Owned(to_quats("rot", rot, repr)?),
+            4,
+            Repr::QuatXyzw,
+        ),
+    };
+    let read = |i: usize| qrepr.to_quat(&q[i * qw..(i + 1) * qw]).map_err(|f| (i, f));
     map_items(batch * steps, 6, |k, o| {
         let (b, i) = (k / steps, k % steps);
         let a = match mode {
@@ -114,7 +145,7 @@ pub fn delta_eef(
             Mode::Chunk => b * t,
         };
         let c = b * t + i + 1;
-        let (qa, qc) = (quat_at(&q, a), quat_at(&q, c));
+        let (qa, qc) = (read(a)?, read(c)?);
         let dp = sub3(vec_at(pos, c), vec_at(pos, a));
         let (dp, dq) = match frame {
             Frame::Ee => (quat_rotate(quat_conj(qa), dp), quat_mul(quat_conj(qa), qc)),
@@ -122,15 +153,22 @@ pub fn delta_eef(
         };
         o[..3].copy_from_slice(&dp);
         o[3..].copy_from_slice(&quat_to_rotvec_unit(dq));
-        Ok::<(), Fault>(())
+        Ok(())
     })
-    .map_err(item_err("deltas"))
+    // The first failing pair holds the first bad rotation: the pairs before it checked all
+    // rotations up to its start.
+    .map_err(|(_, (index, fault))| KinError::Item {
+        arg: "rot",
+        index,
+        fault,
+    })
 }
 
 /// Rebuilds `batch` trajectories of `n + 1` poses from start poses and `n` deltas each.
 ///
 /// The inverse of [`delta_eef`] with the same `frame` and `mode`. Returns positions
 /// (`batch·(n+1)·3`) and rotation vectors (`batch·(n+1)·3`).
+#[allow(clippy::too_many_arguments)] // the seven inputs of the Python signature, plus the batch shape
 pub fn integrate_deltas(
     pos0: &[f64],
     rot0: &[f64],
@@ -159,9 +197,10 @@ pub fn integrate_deltas(
             (p, q) = match (frame, mode) {
                 (Frame::Ee, Mode::Step) => (add3(p, quat_rotate(q, dp)), quat_mul(q, dq)),
                 (Frame::Base, Mode::Step) => (add3(p, dp), quat_mul(dq, q)),
-                (Frame::Ee, Mode::Chunk) => {
-                    (add3(p_start, quat_rotate(q_start, dp)), quat_mul(q_start, dq))
-                }
+                (Frame::Ee, Mode::Chunk) => (
+                    add3(p_start, quat_rotate(q_start, dp)),
+                    quat_mul(q_start, dq),
+                ),
                 (Frame::Base, Mode::Chunk) => (add3(p_start, dp), quat_mul(dq, q_start)),
             };
             // Re-normalising keeps round-off from compounding over long trajectories.
@@ -174,7 +213,10 @@ pub fn integrate_deltas(
         Ok::<(), Fault>(())
     })
     .map_err(item_err("deltas"))?;
-    let (mut pos, mut rv) = (Vec::with_capacity(poses.len() / 2), Vec::with_capacity(poses.len() / 2));
+    let (mut pos, mut rv) = (
+        Vec::with_capacity(poses.len() / 2),
+        Vec::with_capacity(poses.len() / 2),
+    );
     for pose in poses.chunks_exact(6) {
         pos.extend_from_slice(&pose[..3]);
         rv.extend_from_slice(&pose[3..]);
@@ -187,9 +229,18 @@ pub fn integrate_deltas(
 /// `rot` holds, per delta, the orientation of the pose the delta starts from (`R_t`); with it a
 /// base-frame delta `(Δp, Δr)` becomes `(R_tᵀ Δp, R_tᵀ Δr)` in the end-effector frame, since
 /// `R_tᵀ ΔR R_t` rotates the axis of `ΔR` by `R_tᵀ` and keeps its angle.
-pub fn rebase_deltas(deltas: &[f64], rot: &[f64], repr: Repr, src: Frame, dst: Frame) -> Result<Vec<f64>> {
-    if deltas.len() % 6 != 0 {
-        return Err(KinError::shape("deltas", format!("{} values do not split into deltas of 6", deltas.len())));
+pub fn rebase_deltas(
+    deltas: &[f64],
+    rot: &[f64],
+    repr: Repr,
+    src: Frame,
+    dst: Frame,
+) -> Result<Vec<f64>> {
+    if !deltas.len().is_multiple_of(6) {
+        return Err(KinError::shape(
+            "deltas",
+            format!("{} values do not split into deltas of 6", deltas.len()),
+        ));
     }
     let n = deltas.len() / 6;
     check_len("rot", rot, n * repr.width(), "one rotation per delta")?;

@@ -14,6 +14,13 @@ pub type Vec3 = [f64; 3];
 /// A row-major 3×3 matrix.
 pub type Mat3 = [[f64; 3]; 3];
 
+/// glibc's `atan2` falls into slow paths for many ordinary inputs (≈ 35 ns a call here, most of
+/// a conversion's time); the FreeBSD-derived `libm` crate's is < 1 ulp and ≈ 11 ns.
+#[inline]
+fn atan2(y: f64, x: f64) -> f64 {
+    libm::atan2(y, x)
+}
+
 /// Below this angle the series expansions replace `θ / sin(θ/2)` (as scipy does).
 const SMALL_ANGLE: f64 = 1e-3;
 
@@ -27,7 +34,11 @@ pub(crate) fn dot3(a: Vec3, b: Vec3) -> f64 {
 
 #[inline]
 pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 #[inline]
@@ -93,19 +104,29 @@ pub fn quat_rotate(q: Quat, v: Vec3) -> Vec3 {
 
 fn check_finite(x: &[f64]) -> Result<(), Fault> {
     match x.iter().position(|v| !v.is_finite()) {
-        Some(component) => Err(Fault::NonFinite { component, value: x[component] }),
+        Some(component) => Err(Fault::NonFinite {
+            component,
+            value: x[component],
+        }),
         None => Ok(()),
     }
 }
 
 /// Normalises a finite quaternion without underflow or overflow; zero norm is an error.
+#[inline]
 pub fn quat_normalize(q: Quat) -> Result<Quat, Fault> {
-    check_finite(&q)?;
     let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+    // A NaN or inf component makes n2 NaN or inf, so the common case needs no other check.
     if (1e-290..=1e290).contains(&n2) {
         let inv = 1.0 / n2.sqrt();
         return Ok(q.map(|v| v * inv));
     }
+    quat_normalize_slow(q)
+}
+
+#[cold]
+fn quat_normalize_slow(q: Quat) -> Result<Quat, Fault> {
+    check_finite(&q)?;
     let m = q.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
     if m == 0.0 {
         return Err(Fault::ZeroNorm);
@@ -119,8 +140,10 @@ pub fn quat_normalize(q: Quat) -> Result<Quat, Fault> {
 #[inline]
 #[must_use]
 pub fn quat_canonical(q: Quat) -> Quat {
-    let flip = if q[3] != 0.0 {
-        q[3] < 0.0
+    let flip = if q[3] > 0.0 {
+        false
+    } else if q[3] < 0.0 {
+        true
     } else if q[0] != 0.0 {
         q[0] < 0.0
     } else if q[1] != 0.0 {
@@ -128,7 +151,11 @@ pub fn quat_canonical(q: Quat) -> Quat {
     } else {
         q[2] < 0.0
     };
-    if flip { q.map(|v| -v) } else { q }
+    if flip {
+        q.map(|v| -v)
+    } else {
+        q
+    }
 }
 
 /// Rotation vector of a unit quaternion, in the θ ∈ [0, π] convention.
@@ -137,8 +164,10 @@ pub fn quat_canonical(q: Quat) -> Quat {
 pub fn quat_to_rotvec_unit(q: Quat) -> Vec3 {
     let q = quat_canonical(q);
     let v = [q[0], q[1], q[2]];
-    let s = norm3(v);
-    let angle = 2.0 * s.atan2(q[3]);
+    // |v| <= 1, so only underflow can happen, and only when θ is tiny: the series below then
+    // gives 2v, which is exact to first order whatever `s` came out as.
+    let s = dot3(v, v).sqrt();
+    let angle = 2.0 * atan2(s, q[3]);
     // For a unit quaternion |v| = sin(θ/2); dividing by it directly avoids a sin() call.
     let scale = if angle <= SMALL_ANGLE {
         let a2 = angle * angle;
@@ -160,7 +189,12 @@ pub fn rotvec_to_quat(r: Vec3) -> Quat {
     } else {
         (0.5 * angle).sin() / angle
     };
-    [r[0] * scale, r[1] * scale, r[2] * scale, (0.5 * angle).cos()]
+    [
+        r[0] * scale,
+        r[1] * scale,
+        r[2] * scale,
+        (0.5 * angle).cos(),
+    ]
 }
 
 /// Rotation matrix of a unit quaternion.
@@ -178,7 +212,8 @@ pub fn quat_to_matrix(q: Quat) -> Mat3 {
 }
 
 fn det3(m: &Mat3) -> f64 {
-    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
         + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
 }
 
@@ -203,7 +238,9 @@ fn nearest_rotation(m: &Mat3) -> Result<Mat3, Fault> {
     let svd = nalgebra::linalg::SVD::try_new(a, true, true, f64::EPSILON, 10_000)
         .ok_or(Fault::NoConvergence)?;
     // Both factors exist because they were asked for above.
-    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else { return Err(Fault::NoConvergence) };
+    let (Some(u), Some(v_t)) = (svd.u, svd.v_t) else {
+        return Err(Fault::NoConvergence);
+    };
     let r = u * v_t;
     Ok(std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])))
 }
@@ -334,20 +371,29 @@ pub fn quat_to_euler(q: Quat, seq: EulerSeq) -> Vec3 {
     let (a, b, c, d) = if symmetric {
         (q[3], q[i], q[j], q[k] * sign)
     } else {
-        (q[3] - q[j], q[i] + q[k] * sign, q[j] + q[3], q[k] * sign - q[i])
+        (
+            q[3] - q[j],
+            q[i] + q[k] * sign,
+            q[j] + q[3],
+            q[k] * sign - q[i],
+        )
     };
     let (first, third) = if seq.extrinsic { (0, 2) } else { (2, 0) };
     let ab = a.hypot(b);
     let cd = c.hypot(d);
     let mut angles = [0.0; 3];
-    angles[1] = 2.0 * cd.atan2(ab);
-    let half_sum = b.atan2(a);
-    let half_diff = d.atan2(c);
+    angles[1] = 2.0 * atan2(cd, ab);
+    let half_sum = atan2(b, a);
+    let half_diff = atan2(d, c);
     // Exactly degenerate: the first and third axes coincide; put it all in the first angle.
     if cd == 0.0 {
         angles[0] = 2.0 * half_sum;
     } else if ab == 0.0 {
-        angles[0] = if seq.extrinsic { -2.0 * half_diff } else { 2.0 * half_diff };
+        angles[0] = if seq.extrinsic {
+            -2.0 * half_diff
+        } else {
+            2.0 * half_diff
+        };
     } else {
         angles[first] = half_sum - half_diff;
         angles[third] = half_sum + half_diff;
@@ -378,18 +424,26 @@ pub fn rot6d_to_matrix(x: &[f64]) -> Result<Mat3, Fault> {
     let a2 = [x[3], x[4], x[5]];
     let n1 = norm3(a1);
     if n1 == 0.0 {
-        return Err(Fault::Degenerate6d { why: "the first column is zero" });
+        return Err(Fault::Degenerate6d {
+            why: "the first column is zero",
+        });
     }
     let b1 = a1.map(|x| x / n1);
     let u = sub3(a2, scale3(b1, dot3(b1, a2)));
     let n2 = norm3(u);
     // Below this the direction of u is rounding noise, not information.
     if n2 <= 1e-12 * norm3(a2) || n2 == 0.0 {
-        return Err(Fault::Degenerate6d { why: "the second column is zero or parallel to the first" });
+        return Err(Fault::Degenerate6d {
+            why: "the second column is zero or parallel to the first",
+        });
     }
     let b2 = u.map(|x| x / n2);
     let b3 = cross(b1, b2);
-    Ok([[b1[0], b2[0], b3[0]], [b1[1], b2[1], b3[1]], [b1[2], b2[2], b3[2]]])
+    Ok([
+        [b1[0], b2[0], b3[0]],
+        [b1[1], b2[1], b3[1]],
+        [b1[2], b2[2], b3[2]],
+    ])
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -422,11 +476,13 @@ impl Repr {
             "matrix" => Self::Matrix,
             "rot6d" => Self::Rot6d,
             _ => match name.strip_prefix("euler_") {
-                Some(seq) => Self::Euler(EulerSeq::parse(seq).map_err(|_| KinError::UnknownOption {
-                    arg: "repr",
-                    value: name.to_owned(),
-                    expected: REPR_NAMES,
-                })?),
+                Some(seq) => {
+                    Self::Euler(EulerSeq::parse(seq).map_err(|_| KinError::UnknownOption {
+                        arg: "repr",
+                        value: name.to_owned(),
+                        expected: REPR_NAMES,
+                    })?)
+                }
                 None => {
                     return Err(KinError::UnknownOption {
                         arg: "repr",
@@ -450,6 +506,7 @@ impl Repr {
     }
 
     /// Unit quaternion of one rotation given in this representation.
+    #[inline]
     pub fn to_quat(self, x: &[f64]) -> Result<Quat, Fault> {
         match self {
             Self::Rotvec => {
@@ -459,9 +516,10 @@ impl Repr {
             Self::QuatXyzw => quat_normalize([x[0], x[1], x[2], x[3]]),
             Self::QuatWxyz => quat_normalize([x[1], x[2], x[3], x[0]]).map_err(|f| match f {
                 // Report the component as the caller laid it out (w first).
-                Fault::NonFinite { component, value } => {
-                    Fault::NonFinite { component: (component + 1) % 4, value }
-                }
+                Fault::NonFinite { component, value } => Fault::NonFinite {
+                    component: (component + 1) % 4,
+                    value,
+                },
                 other => other,
             }),
             Self::Matrix => {
@@ -477,6 +535,7 @@ impl Repr {
     }
 
     /// Writes the unit quaternion `q` in this representation into `out` (`width()` values).
+    #[inline]
     pub fn write_quat(self, q: Quat, out: &mut [f64]) {
         match self {
             Self::Rotvec => out.copy_from_slice(&quat_to_rotvec_unit(q)),
@@ -497,7 +556,7 @@ const REPR_NAMES: &str = "'rotvec', 'quat_xyzw', 'quat_wxyz', 'matrix', 'rot6d' 
                           'euler_ZYX')";
 
 pub(crate) fn items(arg: &'static str, x: &[f64], width: usize) -> Result<usize> {
-    if x.len() % width != 0 {
+    if !x.len().is_multiple_of(width) {
         return Err(KinError::shape(
             arg,
             format!("{} values do not split into rotations of {width}", x.len()),
@@ -529,8 +588,7 @@ pub fn convert(arg: &'static str, x: &[f64], src: Repr, dst: Repr) -> Result<Vec
     let (wi, wo) = (src.width(), dst.width());
     let n = items(arg, x, wi)?;
     map_items(n, wo, |i, o| {
-        let q = src.to_quat(&x[i * wi..(i + 1) * wi])?;
-        dst.write_quat(q, o);
+        dst.write_quat(src.to_quat(&x[i * wi..(i + 1) * wi])?, o);
         Ok(())
     })
     .map_err(item_err(arg))

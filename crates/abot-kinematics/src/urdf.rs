@@ -18,24 +18,38 @@ pub struct Pose {
 
 impl Pose {
     /// The identity transform.
-    pub const IDENTITY: Self = Self { r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], p: [0.0; 3] };
+    pub const IDENTITY: Self = Self {
+        r: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        p: [0.0; 3],
+    };
 
     /// A transform from a URDF `xyz` and `rpy` (rpy = scipy's extrinsic `'xyz'`).
     #[must_use]
     pub fn from_xyz_rpy(xyz: Vec3, rpy: Vec3) -> Self {
-        let seq = EulerSeq { axes: [0, 1, 2], extrinsic: true };
-        Self { r: quat_to_matrix(euler_to_quat(rpy, seq)), p: xyz }
+        let seq = EulerSeq {
+            axes: [0, 1, 2],
+            extrinsic: true,
+        };
+        Self {
+            r: quat_to_matrix(euler_to_quat(rpy, seq)),
+            p: xyz,
+        }
     }
 
     /// `self ∘ other`: apply `other` first.
     #[must_use]
     pub fn then(&self, other: &Self) -> Self {
-        Self { r: mat_mul(&self.r, &other.r), p: crate::rotation::add3(mat_vec(&self.r, other.p), self.p) }
+        Self {
+            r: mat_mul(&self.r, &other.r),
+            p: crate::rotation::add3(mat_vec(&self.r, other.p), self.p),
+        }
     }
 }
 
 pub(crate) fn mat_mul(a: &Mat3, b: &Mat3) -> Mat3 {
-    std::array::from_fn(|i| std::array::from_fn(|j| a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j]))
+    std::array::from_fn(|i| {
+        std::array::from_fn(|j| a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j])
+    })
 }
 
 pub(crate) fn mat_vec(a: &Mat3, v: Vec3) -> Vec3 {
@@ -104,18 +118,37 @@ impl Ctx<'_> {
     }
 
     fn err(&self, element: impl Into<String>, message: impl Into<String>) -> KinError {
-        KinError::Urdf { source_name: self.source.to_owned(), element: element.into(), message: message.into() }
+        KinError::Urdf {
+            source_name: self.source.to_owned(),
+            element: element.into(),
+            message: message.into(),
+        }
     }
 
-    fn vec3(&self, node: roxmltree::Node<'_, '_>, attr: &str, default: Vec3, owner: &str) -> Result<Vec3> {
-        let Some(text) = node.attribute(attr) else { return Ok(default) };
-        let where_ = format!("{owner} <{}> (line {})", node.tag_name().name(), self.line(node));
+    fn vec3(
+        &self,
+        node: roxmltree::Node<'_, '_>,
+        attr: &str,
+        default: Vec3,
+        owner: &str,
+    ) -> Result<Vec3> {
+        let Some(text) = node.attribute(attr) else {
+            return Ok(default);
+        };
+        let where_ = format!(
+            "{owner} <{}> (line {})",
+            node.tag_name().name(),
+            self.line(node)
+        );
         let mut out = [0.0; 3];
         let mut count = 0;
         for word in text.split_whitespace() {
-            let v: f64 = word
-                .parse()
-                .map_err(|_| self.err(&where_, format!("{attr}=\"{text}\": {word:?} is not a number")))?;
+            let v: f64 = word.parse().map_err(|_| {
+                self.err(
+                    &where_,
+                    format!("{attr}=\"{text}\": {word:?} is not a number"),
+                )
+            })?;
             if !v.is_finite() {
                 return Err(self.err(&where_, format!("{attr}=\"{text}\": values must be finite")));
             }
@@ -125,14 +158,28 @@ impl Ctx<'_> {
             count += 1;
         }
         if count != 3 {
-            return Err(self.err(&where_, format!("{attr}=\"{text}\": expected 3 numbers, got {count}")));
+            return Err(self.err(
+                &where_,
+                format!("{attr}=\"{text}\": expected 3 numbers, got {count}"),
+            ));
         }
         Ok(out)
     }
 
-    fn number(&self, node: roxmltree::Node<'_, '_>, attr: &str, owner: &str) -> Result<Option<f64>> {
-        let Some(text) = node.attribute(attr) else { return Ok(None) };
-        let where_ = format!("{owner} <{}> (line {})", node.tag_name().name(), self.line(node));
+    fn number(
+        &self,
+        node: roxmltree::Node<'_, '_>,
+        attr: &str,
+        owner: &str,
+    ) -> Result<Option<f64>> {
+        let Some(text) = node.attribute(attr) else {
+            return Ok(None);
+        };
+        let where_ = format!(
+            "{owner} <{}> (line {})",
+            node.tag_name().name(),
+            self.line(node)
+        );
         let v: f64 = text
             .trim()
             .parse()
@@ -168,22 +215,32 @@ impl Ctx<'_> {
         };
         let child_el = |tag: &str| node.children().find(|c| c.has_tag_name(tag));
         let link_of = |tag: &str| -> Result<String> {
-            let el = child_el(tag).ok_or_else(|| self.err(&here, format!("missing <{tag}> element")))?;
-            el.attribute("link")
-                .map(str::to_owned)
-                .ok_or_else(|| self.err(&here, format!("<{tag}> (line {}) has no link attribute", self.line(el))))
+            let el =
+                child_el(tag).ok_or_else(|| self.err(&here, format!("missing <{tag}> element")))?;
+            el.attribute("link").map(str::to_owned).ok_or_else(|| {
+                self.err(
+                    &here,
+                    format!("<{tag}> (line {}) has no link attribute", self.line(el)),
+                )
+            })
         };
         let parent = link_of("parent")?;
         let child = link_of("child")?;
         let origin = match child_el("origin") {
-            Some(o) => Pose::from_xyz_rpy(self.vec3(o, "xyz", [0.0; 3], &owner)?, self.vec3(o, "rpy", [0.0; 3], &owner)?),
+            Some(o) => Pose::from_xyz_rpy(
+                self.vec3(o, "xyz", [0.0; 3], &owner)?,
+                self.vec3(o, "rpy", [0.0; 3], &owner)?,
+            ),
             None => Pose::IDENTITY,
         };
         let mut axis = match child_el("axis") {
             Some(a) => self.vec3(a, "xyz", [1.0, 0.0, 0.0], &owner)?,
             None => [1.0, 0.0, 0.0],
         };
-        if matches!(kind, JointKind::Revolute | JointKind::Continuous | JointKind::Prismatic) {
+        if matches!(
+            kind,
+            JointKind::Revolute | JointKind::Continuous | JointKind::Prismatic
+        ) {
             let n = norm3(axis);
             if n == 0.0 {
                 return Err(self.err(&here, "<axis> is the zero vector"));
@@ -192,7 +249,10 @@ impl Ctx<'_> {
         }
         let limit = if matches!(kind, JointKind::Revolute | JointKind::Prismatic) {
             let el = child_el("limit").ok_or_else(|| {
-                self.err(&here, "revolute and prismatic joints need a <limit> element (as urdfdom requires)")
+                self.err(
+                    &here,
+                    "revolute and prismatic joints need a <limit> element (as urdfdom requires)",
+                )
             })?;
             let lower = self.number(el, "lower", &owner)?.unwrap_or(0.0);
             let upper = self.number(el, "upper", &owner)?.unwrap_or(0.0);
@@ -203,7 +263,17 @@ impl Ctx<'_> {
         } else {
             None
         };
-        Ok(Joint { name, kind, parent, child, origin, axis, limit, mimic: child_el("mimic").is_some(), line })
+        Ok(Joint {
+            name,
+            kind,
+            parent,
+            child,
+            origin,
+            axis,
+            limit,
+            mimic: child_el("mimic").is_some(),
+            line,
+        })
     }
 }
 
@@ -226,7 +296,10 @@ impl Urdf {
             element: "document".into(),
             message: format!("not well-formed XML: {e}"),
         })?;
-        let ctx = Ctx { source: source_name, doc: &doc };
+        let ctx = Ctx {
+            source: source_name,
+            doc: &doc,
+        };
         let root = doc.root_element();
         if !root.has_tag_name("robot") {
             return Err(ctx.err(
@@ -241,9 +314,9 @@ impl Urdf {
             match el.tag_name().name() {
                 "link" => {
                     let line = ctx.line(el);
-                    let name = el
-                        .attribute("name")
-                        .ok_or_else(|| ctx.err(format!("<link> (line {line})"), "missing name attribute"))?;
+                    let name = el.attribute("name").ok_or_else(|| {
+                        ctx.err(format!("<link> (line {line})"), "missing name attribute")
+                    })?;
                     if let Some(first) = link_line.insert(name.to_owned(), line) {
                         return Err(ctx.err(
                             format!("link {name:?} (line {line})"),
@@ -261,7 +334,10 @@ impl Urdf {
         for j in &joints {
             let here = format!("joint {:?} (line {})", j.name, j.line);
             if let Some(first) = joint_line.insert(&j.name, j.line) {
-                return Err(ctx.err(here, format!("duplicate joint name (first defined on line {first})")));
+                return Err(ctx.err(
+                    here,
+                    format!("duplicate joint name (first defined on line {first})"),
+                ));
             }
             for (role, link) in [("parent", &j.parent), ("child", &j.child)] {
                 if !link_line.contains_key(link.as_str()) {
@@ -274,11 +350,18 @@ impl Urdf {
             if let Some(other) = parent_of.insert(&j.child, j) {
                 return Err(ctx.err(
                     here,
-                    format!("link {:?} is already the child of joint {:?}; a URDF must be a tree", j.child, other.name),
+                    format!(
+                        "link {:?} is already the child of joint {:?}; a URDF must be a tree",
+                        j.child, other.name
+                    ),
                 ));
             }
         }
-        Ok(Self { source_name: source_name.to_owned(), links, joints })
+        Ok(Self {
+            source_name: source_name.to_owned(),
+            links,
+            joints,
+        })
     }
 }
 
@@ -286,8 +369,12 @@ impl Urdf {
 /// and evaluate them. Public so the regular tests can replay the fuzz corpus.
 #[doc(hidden)]
 pub fn fuzz_one(data: &[u8]) {
-    let Ok(text) = std::str::from_utf8(data) else { return };
-    let Ok(urdf) = Urdf::parse(text, "<fuzz>") else { return };
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    let Ok(urdf) = Urdf::parse(text, "<fuzz>") else {
+        return;
+    };
     let links = &urdf.links;
     for base in links.iter().take(4) {
         for tip in links.iter().rev().take(4) {

@@ -4,10 +4,18 @@ use abot_kinematics::rotation::{convert, EulerSeq, Repr};
 use abot_kinematics::{delta_eef, integrate_deltas, Frame, Mode};
 use proptest::prelude::*;
 
-const SEQS: [&str; 12] = ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx", "xyx", "xzx", "yxy", "yzy", "zxz", "zyz"];
+const SEQS: [&str; 12] = [
+    "xyz", "xzy", "yxz", "yzx", "zxy", "zyx", "xyx", "xzx", "yxy", "yzy", "zxz", "zyz",
+];
 
 fn reprs() -> Vec<Repr> {
-    let mut v = vec![Repr::Rotvec, Repr::QuatXyzw, Repr::QuatWxyz, Repr::Matrix, Repr::Rot6d];
+    let mut v = vec![
+        Repr::Rotvec,
+        Repr::QuatXyzw,
+        Repr::QuatWxyz,
+        Repr::Matrix,
+        Repr::Rot6d,
+    ];
     for s in SEQS {
         v.push(Repr::Euler(EulerSeq::parse(s).unwrap()));
         v.push(Repr::Euler(EulerSeq::parse(&s.to_uppercase()).unwrap()));
@@ -17,8 +25,13 @@ fn reprs() -> Vec<Repr> {
 
 /// A rotation vector with θ < π − 1e-6, where the rotation vector is unique.
 fn rotvec() -> impl Strategy<Value = [f64; 3]> {
-    (prop::array::uniform3(-1.0..1.0f64), 0.0..(std::f64::consts::PI - 1e-6))
-        .prop_filter("direction", |(d, _)| d.iter().map(|x| x * x).sum::<f64>() > 1e-6)
+    (
+        prop::array::uniform3(-1.0..1.0f64),
+        0.0..(std::f64::consts::PI - 1e-6),
+    )
+        .prop_filter("direction", |(d, _)| {
+            d.iter().map(|x| x * x).sum::<f64>() > 1e-6
+        })
         .prop_map(|(d, angle)| {
             let n = d.iter().map(|x| x * x).sum::<f64>().sqrt();
             d.map(|x| x / n * angle)
@@ -29,7 +42,10 @@ fn rotation_distance(a: &[f64], b: &[f64]) -> f64 {
     // Compare through matrices: exact wherever the rotations agree, sign-free at θ = π.
     let ma = convert("a", a, Repr::Rotvec, Repr::Matrix).unwrap();
     let mb = convert("b", b, Repr::Rotvec, Repr::Matrix).unwrap();
-    ma.iter().zip(&mb).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+    ma.iter()
+        .zip(&mb)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 proptest! {

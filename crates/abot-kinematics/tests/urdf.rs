@@ -39,7 +39,10 @@ fn reads_the_chain() {
     assert_eq!(c.limits[1], (f64::NEG_INFINITY, f64::INFINITY));
     // At q = 0 the tip is the composition of the joint origins.
     let t = c.fk_one(&[0.0, 0.0, 0.0]);
-    let origins = u.joints.iter().fold(Pose::IDENTITY, |acc, j| acc.then(&j.origin));
+    let origins = u
+        .joints
+        .iter()
+        .fold(Pose::IDENTITY, |acc, j| acc.then(&j.origin));
     for i in 0..3 {
         assert!((t.p[i] - origins.p[i]).abs() < 1e-15);
         for k in 0..3 {
@@ -48,7 +51,10 @@ fn reads_the_chain() {
     }
     // The prismatic joint moves the tip along its axis in the l2 frame by exactly q.
     let t1 = c.fk_one(&[0.0, 0.0, 0.25]);
-    let moved: f64 = (0..3).map(|i| (t1.p[i] - t.p[i]).powi(2)).sum::<f64>().sqrt();
+    let moved: f64 = (0..3)
+        .map(|i| (t1.p[i] - t.p[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
     assert!((moved - 0.25).abs() < 1e-15);
 }
 
@@ -57,19 +63,61 @@ fn errors_name_the_file_and_the_element() {
     let cases: &[(&str, &str)] = &[
         ("<robot><link", "not well-formed XML"),
         ("<notrobot/>", "root element must be <robot>"),
-        (&ARM.replace(r#"type="continuous""#, r#"type="floating""#), "floating joints cannot be part"),
-        (&ARM.replace(r#"type="continuous""#, r#"type="planar""#), "planar joints cannot be part"),
-        (&ARM.replace(r#"type="continuous""#, r#"type="hinge""#), "unknown type \"hinge\""),
-        (&ARM.replace(r#"xyz="0.2 0 0""#, r#"xyz="0.2 zero 0""#), "\"zero\" is not a number"),
-        (&ARM.replace(r#"xyz="0.2 0 0""#, r#"xyz="0.2 0""#), "expected 3 numbers, got 2"),
-        (&ARM.replace(r#"xyz="0.2 0 0""#, r#"xyz="0.2 0 nan""#), "values must be finite"),
-        (&ARM.replace(r#"<axis xyz="0 1 1"/>"#, r#"<axis xyz="0 0 0"/>"#), "<axis> is the zero vector"),
-        (&ARM.replace(r#"<parent link="l1"/>"#, r#"<parent link="nowhere"/>"#), "parent link \"nowhere\" is not defined"),
-        (&ARM.replace(r#"<child link="l2"/>"#, r#"<child link="l1"/>"#), "parent and child are the same link"),
-        (&ARM.replace(r#"<link name="l2"/>"#, r#"<link name="l1"/>"#), "duplicate link name"),
-        (&ARM.replace(r#"<limit lower="-2" upper="2" effort="1" velocity="1"/>"#, ""), "need a <limit> element"),
-        (&ARM.replace(r#"lower="-2" upper="2""#, r#"lower="2" upper="-2""#), "lower 2 > upper -2"),
-        (&ARM.replace(r#"<child link="tip"/>"#, r#"<child link="l1"/>"#), "already the child"),
+        (
+            &ARM.replace(r#"type="continuous""#, r#"type="floating""#),
+            "floating joints cannot be part",
+        ),
+        (
+            &ARM.replace(r#"type="continuous""#, r#"type="planar""#),
+            "planar joints cannot be part",
+        ),
+        (
+            &ARM.replace(r#"type="continuous""#, r#"type="hinge""#),
+            "unknown type \"hinge\"",
+        ),
+        (
+            &ARM.replace(r#"xyz="0.2 0 0""#, r#"xyz="0.2 zero 0""#),
+            "\"zero\" is not a number",
+        ),
+        (
+            &ARM.replace(r#"xyz="0.2 0 0""#, r#"xyz="0.2 0""#),
+            "expected 3 numbers, got 2",
+        ),
+        (
+            &ARM.replace(r#"xyz="0.2 0 0""#, r#"xyz="0.2 0 nan""#),
+            "values must be finite",
+        ),
+        (
+            &ARM.replace(r#"<axis xyz="0 1 1"/>"#, r#"<axis xyz="0 0 0"/>"#),
+            "<axis> is the zero vector",
+        ),
+        (
+            &ARM.replace(r#"<parent link="l1"/>"#, r#"<parent link="nowhere"/>"#),
+            "parent link \"nowhere\" is not defined",
+        ),
+        (
+            &ARM.replace(r#"<child link="l2"/>"#, r#"<child link="l1"/>"#),
+            "parent and child are the same link",
+        ),
+        (
+            &ARM.replace(r#"<link name="l2"/>"#, r#"<link name="l1"/>"#),
+            "duplicate link name",
+        ),
+        (
+            &ARM.replace(
+                r#"<limit lower="-2" upper="2" effort="1" velocity="1"/>"#,
+                "",
+            ),
+            "need a <limit> element",
+        ),
+        (
+            &ARM.replace(r#"lower="-2" upper="2""#, r#"lower="2" upper="-2""#),
+            "lower 2 > upper -2",
+        ),
+        (
+            &ARM.replace(r#"<child link="tip"/>"#, r#"<child link="l1"/>"#),
+            "already the child",
+        ),
     ];
     for (xml, needle) in cases {
         let msg = urdf_error(xml);
@@ -85,11 +133,15 @@ fn errors_name_the_file_and_the_element() {
 fn links_that_do_not_connect() {
     let xml = ARM.replace("</robot>", r#"<link name="loose"/></robot>"#);
     let u = Urdf::parse(&xml, "test.urdf").unwrap();
-    let msg = Chain::new(&u, "base", "loose", None).unwrap_err().to_string();
+    let msg = Chain::new(&u, "base", "loose", None)
+        .unwrap_err()
+        .to_string();
     assert!(msg.contains("not connected to base_link \"base\""), "{msg}");
     let msg = Chain::new(&u, "tip", "base", None).unwrap_err().to_string();
     assert!(msg.contains("not connected"), "{msg}");
-    let msg = Chain::new(&u, "base", "nope", None).unwrap_err().to_string();
+    let msg = Chain::new(&u, "base", "nope", None)
+        .unwrap_err()
+        .to_string();
     assert!(msg.contains("no such link"), "{msg}");
 }
 
@@ -113,5 +165,9 @@ fn fuzz_corpus_never_panics() {
         abot_kinematics::urdf::fuzz_one(&bytes);
         seen += 1;
     }
-    assert!(seen >= 5, "corpus at {} has only {seen} files", dir.display());
+    assert!(
+        seen >= 5,
+        "corpus at {} has only {seen} files",
+        dir.display()
+    );
 }

@@ -2,7 +2,10 @@
 
 use crate::error::{type_error, AbotError};
 use numpy::ndarray::{ArrayD, IxDyn};
-use numpy::{IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
 use pyo3::prelude::*;
 use std::borrow::Cow;
 
@@ -24,13 +27,25 @@ impl<'py> Input<'py> {
     pub fn extract(name: &'static str, obj: &Bound<'py, PyAny>) -> PyResult<Self> {
         let borrow = |e: numpy::BorrowError| AbotError::new_err(format!("{name}: {e}"));
         if let Ok(a) = obj.cast::<PyArrayDyn<f64>>() {
-            return Ok(Self { held: Held::F64(a.try_readonly().map_err(borrow)?), name });
+            return Ok(Self {
+                held: Held::F64(a.try_readonly().map_err(borrow)?),
+                name,
+            });
         }
         if let Ok(a) = obj.cast::<PyArrayDyn<f32>>() {
-            return Ok(Self { held: Held::F32(a.try_readonly().map_err(borrow)?), name });
+            return Ok(Self {
+                held: Held::F32(a.try_readonly().map_err(borrow)?),
+                name,
+            });
         }
         if let Ok(a) = obj.cast::<PyUntypedArray>() {
-            return Err(type_error(name, format!("expected a float32 or float64 array, got dtype {}", a.dtype())));
+            return Err(type_error(
+                name,
+                format!(
+                    "expected a float32 or float64 array, got dtype {}",
+                    a.dtype()
+                ),
+            ));
         }
         let py = obj.py();
         let converted = py
@@ -40,7 +55,10 @@ impl<'py> Input<'py> {
         let a = converted
             .cast_into::<PyArrayDyn<f64>>()
             .map_err(|_| type_error(name, "expected an array of floats"))?;
-        Ok(Self { held: Held::F64(a.try_readonly().map_err(borrow)?), name })
+        Ok(Self {
+            held: Held::F64(a.try_readonly().map_err(borrow)?),
+            name,
+        })
     }
 
     /// The array's shape.
@@ -77,7 +95,10 @@ impl<'py> Input<'py> {
             return Err(AbotError::new_err(format!(
                 "{}: expected shape (..., {}) for {what}, got {}",
                 self.name,
-                tail.iter().map(ToString::to_string).collect::<Vec<_>>().join(", "),
+                tail.iter()
+                    .map(ToString::to_string)
+                    .collect::<Vec<_>>()
+                    .join(", "),
                 fmt_shape(s)
             )));
         }
@@ -89,18 +110,36 @@ impl<'py> Input<'py> {
 pub fn fmt_shape(s: &[usize]) -> String {
     match s {
         [one] => format!("({one},)"),
-        _ => format!("({})", s.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ")),
+        _ => format!(
+            "({})",
+            s.iter()
+                .map(ToString::to_string)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
     }
 }
 
 /// Wraps `data` as a new array of `shape` without copying (float32 if asked, which converts).
-pub fn output<'py>(py: Python<'py>, data: Vec<f64>, shape: &[usize], f32: bool) -> PyResult<Bound<'py, PyAny>> {
-    let bad = |e: numpy::ndarray::ShapeError| AbotError::new_err(format!("internal shape error: {e}"));
+pub fn output<'py>(
+    py: Python<'py>,
+    data: Vec<f64>,
+    shape: &[usize],
+    f32: bool,
+) -> PyResult<Bound<'py, PyAny>> {
+    let bad =
+        |e: numpy::ndarray::ShapeError| AbotError::new_err(format!("internal shape error: {e}"));
     if f32 {
         let v: Vec<f32> = data.iter().map(|&x| x as f32).collect();
-        Ok(ArrayD::from_shape_vec(IxDyn(shape), v).map_err(bad)?.into_pyarray(py).into_any())
+        Ok(ArrayD::from_shape_vec(IxDyn(shape), v)
+            .map_err(bad)?
+            .into_pyarray(py)
+            .into_any())
     } else {
-        Ok(ArrayD::from_shape_vec(IxDyn(shape), data).map_err(bad)?.into_pyarray(py).into_any())
+        Ok(ArrayD::from_shape_vec(IxDyn(shape), data)
+            .map_err(bad)?
+            .into_pyarray(py)
+            .into_any())
     }
 }
 

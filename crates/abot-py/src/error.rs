@@ -11,7 +11,12 @@ create_exception!(
     PyValueError,
     "Invalid input to an abot_core function (a subclass of ValueError)."
 );
-create_exception!(abot_core, UrdfError, AbotError, "A URDF that is malformed or lacks the asked-for chain.");
+create_exception!(
+    abot_core,
+    UrdfError,
+    AbotError,
+    "A URDF that is malformed or lacks the asked-for chain."
+);
 
 /// The leading (batch) shape of each array argument, to turn flat item indices into `arg[i, j]`.
 pub type Shapes<'a> = &'a [(&'static str, &'a [usize])];
@@ -37,7 +42,10 @@ pub fn nd_index(arg: &str, flat: usize, lead: &[usize]) -> String {
 pub fn to_py(err: KinError, shapes: Shapes<'_>) -> PyErr {
     match err {
         KinError::Item { arg, index, fault } => {
-            let lead = shapes.iter().find(|(name, _)| *name == arg).map_or(&[][..], |(_, s)| *s);
+            let lead = shapes
+                .iter()
+                .find(|(name, _)| *name == arg)
+                .map_or(&[][..], |(_, s)| *s);
             AbotError::new_err(format!("{}: {fault}", nd_index(arg, index, lead)))
         }
         e @ KinError::Urdf { .. } => UrdfError::new_err(e.to_string()),

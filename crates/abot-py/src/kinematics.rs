@@ -49,13 +49,20 @@ pub fn delta_eef<'py>(
     let lr = rot.lead(&tail(repr), "rotations")?;
     same_lead(&pos, &lp, &rot, &lr)?;
     let Some((&t, batch_shape)) = lp.split_last() else {
-        return Err(AbotError::new_err("pos: expected shape (..., T, 3), got (3,)"));
+        return Err(AbotError::new_err(
+            "pos: expected shape (..., T, 3), got (3,)",
+        ));
     };
     let batch: usize = batch_shape.iter().product();
     let (p, r) = (pos.values(), rot.values());
     let out = py.detach(|| pose::delta_eef(&p, &r, batch, t, repr, frame, mode));
     let out = core(out, &[("pos", &lp), ("rot", &lr)])?;
-    output(py, out, &join(batch_shape, &[t.saturating_sub(1), 6]), pos.is_f32() && rot.is_f32())
+    output(
+        py,
+        out,
+        &join(batch_shape, &[t.saturating_sub(1), 6]),
+        pos.is_f32() && rot.is_f32(),
+    )
 }
 
 /// Poses from start poses and deltas: the inverse of `delta_eef` with the same `frame` and
@@ -76,14 +83,19 @@ pub fn integrate_deltas<'py>(
     let repr = parse_repr(repr)?;
     let frame = core(Frame::parse("frame", frame), &[])?;
     let mode = core(Mode::parse(mode), &[])?;
-    let (pos0, rot0, deltas) =
-        (Input::extract("pos0", pos0)?, Input::extract("rot0", rot0)?, Input::extract("deltas", deltas)?);
+    let (pos0, rot0, deltas) = (
+        Input::extract("pos0", pos0)?,
+        Input::extract("rot0", rot0)?,
+        Input::extract("deltas", deltas)?,
+    );
     let lp = pos0.lead(&[3], "positions")?;
     let lr = rot0.lead(&tail(repr), "rotations")?;
     same_lead(&pos0, &lp, &rot0, &lr)?;
     let ld = deltas.lead(&[6], "deltas")?;
     let Some((&n, ld_batch)) = ld.split_last() else {
-        return Err(AbotError::new_err("deltas: expected shape (..., N, 6), got (6,)"));
+        return Err(AbotError::new_err(
+            "deltas: expected shape (..., N, 6), got (6,)",
+        ));
     };
     same_lead(&pos0, &lp, &deltas, ld_batch)?;
     let batch: usize = lp.iter().product();
@@ -110,7 +122,10 @@ pub fn rebase_deltas<'py>(
     let repr = parse_repr(repr)?;
     let src = core(Frame::parse("src", src), &[])?;
     let dst = core(Frame::parse("dst", dst), &[])?;
-    let (deltas, rot) = (Input::extract("deltas", deltas)?, Input::extract("rot", rot)?);
+    let (deltas, rot) = (
+        Input::extract("deltas", deltas)?,
+        Input::extract("rot", rot)?,
+    );
     let ld = deltas.lead(&[6], "deltas")?;
     let lr = rot.lead(&tail(repr), "rotations")?;
     same_lead(&deltas, &ld, &rot, &lr)?;
@@ -144,8 +159,11 @@ impl Chain {
         let tcp = match tcp {
             None => None,
             Some((xyz, rpy)) => {
-                let (Ok(xyz), Ok(rpy)) = (<[f64; 3]>::try_from(xyz), <[f64; 3]>::try_from(rpy)) else {
-                    return Err(AbotError::new_err("tcp: expected (xyz, rpy) with three numbers each"));
+                let (Ok(xyz), Ok(rpy)) = (<[f64; 3]>::try_from(xyz), <[f64; 3]>::try_from(rpy))
+                else {
+                    return Err(AbotError::new_err(
+                        "tcp: expected (xyz, rpy) with three numbers each",
+                    ));
                 };
                 Some((xyz, rpy))
             }
@@ -159,11 +177,16 @@ impl Chain {
             }
         } else {
             let path: PathBuf = path_or_xml.extract().map_err(|_| {
-                crate::error::type_error("path_or_xml", "expected a path (str or os.PathLike) or URDF XML text")
+                crate::error::type_error(
+                    "path_or_xml",
+                    "expected a path (str or os.PathLike) or URDF XML text",
+                )
             })?;
             core(py.detach(|| Urdf::from_file(&path)), &[])?
         };
-        Ok(Self { inner: core(CoreChain::new(&urdf, base_link, tip_link, tcp), &[])? })
+        Ok(Self {
+            inner: core(CoreChain::new(&urdf, base_link, tip_link, tcp), &[])?,
+        })
     }
 
     /// Number of movable joints (the length of a joint vector).
@@ -181,7 +204,12 @@ impl Chain {
     /// Joint limits (dof, 2) as [lower, upper]; continuous joints are [-inf, inf].
     #[getter]
     fn limits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let flat = self.inner.limits.iter().flat_map(|&(lo, hi)| [lo, hi]).collect();
+        let flat = self
+            .inner
+            .limits
+            .iter()
+            .flat_map(|&(lo, hi)| [lo, hi])
+            .collect();
         output(py, flat, &[self.inner.dof(), 2], false)
     }
 
@@ -208,11 +236,21 @@ impl Chain {
 
     /// Tip positions (..., 3) and unit quaternions (..., 4) [x, y, z, w] with w >= 0 for joint
     /// vectors q (..., dof).
-    fn fk_pos_quat<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    fn fk_pos_quat<'py>(
+        &self,
+        py: Python<'py>,
+        q: &Bound<'py, PyAny>,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
         let (q, lead, n) = self.joints(q)?;
         let values = q.values();
-        let (pos, quat) = core(py.detach(|| self.inner.fk_pos_quat(&values, n)), &[("q", &lead)])?;
-        Ok((output(py, pos, &join(&lead, &[3]), q.is_f32())?, output(py, quat, &join(&lead, &[4]), q.is_f32())?))
+        let (pos, quat) = core(
+            py.detach(|| self.inner.fk_pos_quat(&values, n)),
+            &[("q", &lead)],
+        )?;
+        Ok((
+            output(py, pos, &join(&lead, &[3]), q.is_f32())?,
+            output(py, quat, &join(&lead, &[4]), q.is_f32())?,
+        ))
     }
 
     fn __repr__(&self) -> String {

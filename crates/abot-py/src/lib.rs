@@ -26,13 +26,19 @@ fn _after_fork_in_child() {
     abot_kinematics::parallel::after_fork_in_child();
 }
 
-fn submodule(parent: &Bound<'_, PyModule>, name: &str, fill: fn(&Bound<'_, PyModule>) -> PyResult<()>) -> PyResult<()> {
+fn submodule(
+    parent: &Bound<'_, PyModule>,
+    name: &str,
+    fill: fn(&Bound<'_, PyModule>) -> PyResult<()>,
+) -> PyResult<()> {
     let py = parent.py();
     let m = PyModule::new(py, name)?;
     fill(&m)?;
     parent.add_submodule(&m)?;
     // Makes `import abot_core._core.<name>` work like a real package.
-    py.import("sys")?.getattr("modules")?.set_item(format!("abot_core._core.{name}"), &m)?;
+    py.import("sys")?
+        .getattr("modules")?
+        .set_item(format!("abot_core._core.{name}"), &m)?;
     Ok(())
 }
 

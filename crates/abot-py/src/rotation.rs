@@ -27,7 +27,9 @@ fn run<'py>(
     let x = Input::extract(arg, x)?;
     let lead = x.lead(&tail(src), &describe(src))?;
     let values = x.values();
-    let out = py.detach(|| convert(arg, &values, src, dst)).map_err(|e| to_py(e, &[(arg, &lead)]))?;
+    let out = py
+        .detach(|| convert(arg, &values, src, dst))
+        .map_err(|e| to_py(e, &[(arg, &lead)]))?;
     output(py, out, &join(&lead, &tail(dst)), x.is_f32())
 }
 
@@ -42,51 +44,79 @@ fn describe(r: Repr) -> String {
 }
 
 fn quat(scalar_first: bool) -> Repr {
-    if scalar_first { Repr::QuatWxyz } else { Repr::QuatXyzw }
+    if scalar_first {
+        Repr::QuatWxyz
+    } else {
+        Repr::QuatXyzw
+    }
 }
 
 fn euler(seq: &str) -> PyResult<Repr> {
-    Ok(Repr::Euler(EulerSeq::parse(seq).map_err(|e| to_py(e, &[]))?))
+    Ok(Repr::Euler(
+        EulerSeq::parse(seq).map_err(|e| to_py(e, &[]))?,
+    ))
 }
 
 /// Rotation vectors (..., 3) of quaternions (..., 4); normalises, θ ∈ [0, π]. Copies.
 #[pyfunction]
 #[pyo3(signature = (q, *, scalar_first = false))]
-pub fn quat_to_rotvec<'py>(py: Python<'py>, q: &Bound<'py, PyAny>, scalar_first: bool) -> PyResult<Bound<'py, PyAny>> {
+pub fn quat_to_rotvec<'py>(
+    py: Python<'py>,
+    q: &Bound<'py, PyAny>,
+    scalar_first: bool,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "q", q, quat(scalar_first), Repr::Rotvec)
 }
 
 /// Unit quaternions (..., 4) of rotation vectors (..., 3), scalar last unless `scalar_first`.
 #[pyfunction]
 #[pyo3(signature = (r, *, scalar_first = false))]
-pub fn rotvec_to_quat<'py>(py: Python<'py>, r: &Bound<'py, PyAny>, scalar_first: bool) -> PyResult<Bound<'py, PyAny>> {
+pub fn rotvec_to_quat<'py>(
+    py: Python<'py>,
+    r: &Bound<'py, PyAny>,
+    scalar_first: bool,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "r", r, Repr::Rotvec, quat(scalar_first))
 }
 
 /// Rotation vectors (..., 3) of rotation matrices (..., 3, 3); non-orthonormal matrices are
 /// projected onto the nearest rotation (as scipy 1.17), det <= 0 is an error.
 #[pyfunction]
-pub fn matrix_to_rotvec<'py>(py: Python<'py>, m: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+pub fn matrix_to_rotvec<'py>(
+    py: Python<'py>,
+    m: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "m", m, Repr::Matrix, Repr::Rotvec)
 }
 
 /// Rotation matrices (..., 3, 3) of rotation vectors (..., 3).
 #[pyfunction]
-pub fn rotvec_to_matrix<'py>(py: Python<'py>, r: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+pub fn rotvec_to_matrix<'py>(
+    py: Python<'py>,
+    r: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "r", r, Repr::Rotvec, Repr::Matrix)
 }
 
 /// Rotation vectors (..., 3) of Euler angles (..., 3) in radians; `seq` as scipy
 /// (lower case extrinsic, upper case intrinsic).
 #[pyfunction]
-pub fn euler_to_rotvec<'py>(py: Python<'py>, e: &Bound<'py, PyAny>, seq: &str) -> PyResult<Bound<'py, PyAny>> {
+pub fn euler_to_rotvec<'py>(
+    py: Python<'py>,
+    e: &Bound<'py, PyAny>,
+    seq: &str,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "e", e, euler(seq)?, Repr::Rotvec)
 }
 
 /// Euler angles (..., 3) in radians of rotation vectors (..., 3); `seq` as scipy. At exact
 /// gimbal lock the third angle is 0 (scipy's convention), without a warning.
 #[pyfunction]
-pub fn rotvec_to_euler<'py>(py: Python<'py>, r: &Bound<'py, PyAny>, seq: &str) -> PyResult<Bound<'py, PyAny>> {
+pub fn rotvec_to_euler<'py>(
+    py: Python<'py>,
+    r: &Bound<'py, PyAny>,
+    seq: &str,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "r", r, Repr::Rotvec, euler(seq)?)
 }
 
@@ -107,13 +137,21 @@ pub fn rotvec_to_rot6d<'py>(py: Python<'py>, r: &Bound<'py, PyAny>) -> PyResult<
 /// "matrix" (..., 3, 3), "rot6d" or "euler_<seq>".
 #[pyfunction]
 #[pyo3(name = "to_rotvec")]
-pub fn to_rotvec_py<'py>(py: Python<'py>, x: &Bound<'py, PyAny>, repr: &str) -> PyResult<Bound<'py, PyAny>> {
+pub fn to_rotvec_py<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    repr: &str,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "x", x, parse_repr(repr)?, Repr::Rotvec)
 }
 
 /// Rotations in `repr` (see `to_rotvec`) of rotation vectors (..., 3).
 #[pyfunction]
-pub fn from_rotvec<'py>(py: Python<'py>, r: &Bound<'py, PyAny>, repr: &str) -> PyResult<Bound<'py, PyAny>> {
+pub fn from_rotvec<'py>(
+    py: Python<'py>,
+    r: &Bound<'py, PyAny>,
+    repr: &str,
+) -> PyResult<Bound<'py, PyAny>> {
     run(py, "r", r, Repr::Rotvec, parse_repr(repr)?)
 }
 
