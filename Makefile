@@ -47,7 +47,7 @@ lint: $(BUILD) ## rustfmt, clippy, ruff, mypy stubtest
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets -- -D warnings
 	ruff check python tests benches
-	$(PY) -m mypy.stubtest abot_core --allowlist stubtest-allowlist.txt
+	$(PY) -m mypy.stubtest abot_core
 
 FUZZ_SECONDS ?= 60
 fuzz: ## fuzz the URDF parser with cargo-fuzz for FUZZ_SECONDS (installs cargo-fuzz)

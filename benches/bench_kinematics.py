@@ -14,13 +14,12 @@ import platform
 import time
 from collections.abc import Callable
 
-import numpy as np
-from scipy.spatial.transform import Rotation
-
 import abot_core
+import numpy as np
 from abot.robots import ARMS, arm_urdf
 from abot_core import rotation as R
 from abot_core.kinematics import Chain, delta_eef
+from scipy.spatial.transform import Rotation
 
 
 def best(fn: Callable[[], object], repeat: int) -> float:
@@ -46,8 +45,15 @@ def numpy_quat_to_rotvec(q: np.ndarray) -> np.ndarray:
 def numpy_quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ax, ay, az, aw = a.T
     bx, by, bz, bw = b.T
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], 1)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        1,
+    )
 
 
 def numpy_delta_eef(pos: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -104,37 +110,77 @@ def main() -> None:
     args = ap.parse_args()
     n, rep = args.n, args.repeat
     rng = np.random.default_rng(0)
-    print(f"N = {n:,}; {os.cpu_count()} cores; RAYON_NUM_THREADS="
-          f"{os.environ.get('RAYON_NUM_THREADS', 'unset')}; {platform.processor() or platform.machine()}")
-    print("| operation | abot_core ns/elem (all cores) | abot_core ns/elem (1 thread) | peers: ns/elem (speed-up vs ours, all cores) |")
+    threads = os.environ.get("RAYON_NUM_THREADS", "unset")
+    cpu = platform.processor() or platform.machine()
+    print(f"N = {n:,}; {os.cpu_count()} cores; RAYON_NUM_THREADS={threads}; {cpu}")
+    print(
+        "| operation | abot_core ns/elem (all cores) | abot_core ns/elem (1 thread) "
+        "| peers: ns/elem (speed-up vs ours, all cores) |"
+    )
     print("|---|---|---|---|")
 
     q = rng.normal(size=(n, 4))
     par, one = timed_both(lambda: R.quat_to_rotvec(q), rep)
-    peers = {"scipy": best(lambda: Rotation.from_quat(q).as_rotvec(), rep),
-             "numpy": best(lambda: numpy_quat_to_rotvec(q), rep)}
+    peers = {
+        "scipy": best(lambda: Rotation.from_quat(q).as_rotvec(), rep),
+        "numpy": best(lambda: numpy_quat_to_rotvec(q), rep),
+    }
     print(row("quat → rotvec", n, par, one, peers))
 
     r = Rotation.from_quat(q).as_rotvec()
     par, one = timed_both(lambda: R.rotvec_to_quat(r), rep)
-    print(row("rotvec → quat", n, par, one, {"scipy": best(lambda: Rotation.from_rotvec(r).as_quat(), rep)}))
+    print(
+        row(
+            "rotvec → quat",
+            n,
+            par,
+            one,
+            {"scipy": best(lambda: Rotation.from_rotvec(r).as_quat(), rep)},
+        )
+    )
 
     m = Rotation.from_rotvec(r).as_matrix()
     par, one = timed_both(lambda: R.matrix_to_rotvec(m), rep)
-    print(row("matrix → rotvec", n, par, one, {"scipy": best(lambda: Rotation.from_matrix(m).as_rotvec(), rep)}))
+    print(
+        row(
+            "matrix → rotvec",
+            n,
+            par,
+            one,
+            {"scipy": best(lambda: Rotation.from_matrix(m).as_rotvec(), rep)},
+        )
+    )
 
     e = rng.uniform(-np.pi, np.pi, size=(n, 3))
     par, one = timed_both(lambda: R.euler_to_rotvec(e, "xyz"), rep)
-    print(row("euler xyz → rotvec", n, par, one, {"scipy": best(lambda: Rotation.from_euler("xyz", e).as_rotvec(), rep)}))
+    print(
+        row(
+            "euler xyz → rotvec",
+            n,
+            par,
+            one,
+            {"scipy": best(lambda: Rotation.from_euler("xyz", e).as_rotvec(), rep)},
+        )
+    )
 
     par, one = timed_both(lambda: R.rotvec_to_euler(r, "ZYX"), rep)
-    print(row("rotvec → euler ZYX", n, par, one, {"scipy": best(lambda: Rotation.from_rotvec(r).as_euler("ZYX"), rep)}))
+    print(
+        row(
+            "rotvec → euler ZYX",
+            n,
+            par,
+            one,
+            {"scipy": best(lambda: Rotation.from_rotvec(r).as_euler("ZYX"), rep)},
+        )
+    )
 
     pos = np.cumsum(rng.normal(scale=0.01, size=(n + 1, 3)), axis=0)
     qt = Rotation.from_rotvec(np.cumsum(rng.normal(scale=0.05, size=(n + 1, 3)), axis=0)).as_quat()
     par, one = timed_both(lambda: delta_eef(pos, qt, repr="quat_xyzw"), rep)
-    peers = {"scipy": best(lambda: scipy_delta_eef(pos, qt), rep),
-             "numpy": best(lambda: numpy_delta_eef(pos, qt), rep)}
+    peers = {
+        "scipy": best(lambda: scipy_delta_eef(pos, qt), rep),
+        "numpy": best(lambda: numpy_delta_eef(pos, qt), rep),
+    }
     print(row("delta-EEF (quat, ee frame) per pair", n, par, one, peers))
 
     mt = Rotation.from_quat(qt).as_matrix()
@@ -148,9 +194,16 @@ def main() -> None:
         qj = rng.uniform(-1, 1, size=(n, chain.dof))
         par, one = timed_both(lambda chain=chain, qj=qj: chain.fk(qj), rep)
         k = args.n_pin
-        t_pin = best(lambda urdf=urdf, spec=spec, qj=qj: pinocchio_fk(urdf, spec.tip_link, qj[:k]), 1)
-        print(row(f"FK {arm} ({chain.dof} joints) per configuration", n, par, one,
-                  {"Pinocchio (Python loop)": t_pin * n / k}))
+        t_pin = best(lambda urdf=urdf, tip=spec.tip_link, qk=qj[:k]: pinocchio_fk(urdf, tip, qk), 1)
+        print(
+            row(
+                f"FK {arm} ({chain.dof} joints) per configuration",
+                n,
+                par,
+                one,
+                {"Pinocchio (Python loop)": t_pin * n / k},
+            )
+        )
 
 
 if __name__ == "__main__":

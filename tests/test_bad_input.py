@@ -1,14 +1,13 @@
 """Bad input raises a clear exception (class and key words checked), never a crash or garbage."""
 
+import abot_core
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-
-import abot_core
 from abot.robots import arm_urdf
 from abot_core import rotation as R
 from abot_core.kinematics import Chain, delta_eef, integrate_deltas, rebase_deltas
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 ARM = """<robot name="a">
   <link name="base"/><link name="l1"/><link name="tip"/>
@@ -25,7 +24,9 @@ def test_errors_are_value_errors():
 
 
 def test_wrong_shapes():
-    with pytest.raises(abot_core.AbotError, match=r"q: expected shape \(\.\.\., 4\) for quaternions, got \(5, 3\)"):
+    with pytest.raises(
+        abot_core.AbotError, match=r"q: expected shape \(\.\.\., 4\) for quaternions, got \(5, 3\)"
+    ):
         R.quat_to_rotvec(np.zeros((5, 3)))
     with pytest.raises(ValueError, match=r"m: expected shape \(\.\.\., 3, 3\)"):
         R.matrix_to_rotvec(np.zeros((5, 9)))
@@ -38,7 +39,9 @@ def test_wrong_shapes():
 def test_wrong_dtypes_are_type_errors():
     with pytest.raises(TypeError, match="q: expected a float32 or float64 array, got dtype int64"):
         R.quat_to_rotvec(np.zeros((2, 4), dtype=np.int64))
-    with pytest.raises(TypeError, match="q: expected a float32 or float64 array, got dtype complex128"):
+    with pytest.raises(
+        TypeError, match="q: expected a float32 or float64 array, got dtype complex128"
+    ):
         R.quat_to_rotvec(np.zeros((2, 4), dtype=complex))
     with pytest.raises(TypeError, match="r: expected an array of floats"):
         R.rotvec_to_quat("abc")
@@ -82,7 +85,9 @@ def test_matrices_that_are_not_rotations():
 
 
 def test_degenerate_rot6d():
-    with pytest.raises(ValueError, match=r"x\[0\]: degenerate 6-D rotation: the first column is zero"):
+    with pytest.raises(
+        ValueError, match=r"x\[0\]: degenerate 6-D rotation: the first column is zero"
+    ):
         R.rot6d_to_rotvec(np.array([[0, 0, 0, 1.0, 0, 0]]))
     with pytest.raises(ValueError, match="parallel to the first"):
         R.rot6d_to_rotvec(np.array([[1.0, 2, 3, 2, 4, 6]]))
@@ -92,9 +97,9 @@ def test_unknown_repr_and_seq():
     with pytest.raises(ValueError, match=r"repr: unknown value \"quat\"; expected 'rotvec'"):
         R.to_rotvec(np.zeros(4), "quat")
     for seq in ["xyy", "xYz", "xy", "abc", "xyzx"]:
-        with pytest.raises(ValueError, match=f"seq: unknown value \"{seq}\""):
+        with pytest.raises(ValueError, match=f'seq: unknown value "{seq}"'):
             R.rotvec_to_euler(np.zeros(3), seq)
-    with pytest.raises(ValueError, match="repr: unknown value \"euler_xxy\""):
+    with pytest.raises(ValueError, match='repr: unknown value "euler_xxy"'):
         R.from_rotvec(np.zeros(3), "euler_xxy")
     with pytest.raises(ValueError, match="frame: unknown value \"world\"; expected 'ee' or 'base'"):
         delta_eef(np.zeros((2, 3)), np.zeros((2, 3)), repr="rotvec", frame="world")
@@ -127,7 +132,10 @@ def test_pose_shape_mismatches():
 
 def test_joint_vectors_of_the_wrong_length_and_nan():
     chain = Chain.from_urdf(ARM, "base", "tip")
-    with pytest.raises(ValueError, match=r'q: expected shape \(\.\.\., 2\) for the 2 joints \["j1", "j2"\], got \(5, 3\)'):
+    with pytest.raises(
+        ValueError,
+        match=r'q: expected shape \(\.\.\., 2\) for the 2 joints \["j1", "j2"\], got \(5, 3\)',
+    ):
         chain.fk(np.zeros((5, 3)))
     q = np.zeros((3, 2))
     q[1, 1] = np.nan
@@ -140,7 +148,9 @@ def test_joint_vectors_of_the_wrong_length_and_nan():
 def test_malformed_urdf_names_file_and_element(tmp_path):
     bad = tmp_path / "bad.urdf"
     bad.write_text(ARM.replace('type="continuous"', 'type="floating"'))
-    with pytest.raises(abot_core.UrdfError, match=r"bad\.urdf: joint \"j2\" \(line 5\): floating joints"):
+    with pytest.raises(
+        abot_core.UrdfError, match=r"bad\.urdf: joint \"j2\" \(line 5\): floating joints"
+    ):
         Chain.from_urdf(bad, "base", "tip")
     with pytest.raises(abot_core.UrdfError, match=r"<string>: document: not well-formed XML"):
         Chain.from_urdf("<robot><link name='a'>", "a", "a")
@@ -171,9 +181,13 @@ def test_mutated_urdf_never_crashes(data):
     for _ in range(data.draw(st.integers(1, 4))):
         i = data.draw(st.integers(0, len(text)))
         j = data.draw(st.integers(i, min(len(text), i + 20)))
-        text = text[:i] + data.draw(st.text(alphabet='<>/="0123456789.-e nab', max_size=8)) + text[j:]
+        text = (
+            text[:i] + data.draw(st.text(alphabet='<>/="0123456789.-e nab', max_size=8)) + text[j:]
+        )
     try:
-        chain = Chain.from_urdf(text if text.lstrip().startswith("<") else "<" + text, "base", "tip")
+        chain = Chain.from_urdf(
+            text if text.lstrip().startswith("<") else "<" + text, "base", "tip"
+        )
     except abot_core.UrdfError:
         return
     out = chain.fk(np.zeros((3, chain.dof)))

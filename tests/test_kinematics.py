@@ -5,10 +5,9 @@ Tolerance: 1e-12 absolute for deltas; 1e-9 for re-integrating 1,000 steps (the i
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
 from abot_core import rotation as R
 from abot_core.kinematics import delta_eef, integrate_deltas, rebase_deltas
+from scipy.spatial.transform import Rotation
 
 TOL = 1e-12
 rng = np.random.default_rng(7)
@@ -85,8 +84,9 @@ def test_rebase_deltas_between_frames():
 def test_osc_style_base_deltas_become_ee_deltas():
     """An OSC arm commands base-frame deltas; the unified space wants them in the ee frame."""
     r0 = Rotation.from_rotvec(rng.normal(size=(500, 3)))
-    cmd = np.concatenate([rng.normal(scale=0.01, size=(500, 3)),
-                          rng.normal(scale=0.05, size=(500, 3))], axis=1)
+    cmd = np.concatenate(
+        [rng.normal(scale=0.01, size=(500, 3)), rng.normal(scale=0.05, size=(500, 3))], axis=1
+    )
     ee = rebase_deltas(cmd, r0.as_matrix(), repr="matrix")
     # The commanded motion, applied in the base frame, equals the ee delta applied in the ee frame.
     after_base = Rotation.from_rotvec(cmd[:, 3:]) * r0

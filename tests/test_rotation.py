@@ -6,11 +6,10 @@ relative accuracy, since an absolute bar says nothing about a 1e-300 rad rotatio
 
 import numpy as np
 import pytest
+from abot_core import rotation as R
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
-
-from abot_core import rotation as R
 
 TOL = 1e-12
 SEQS = ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx", "xyx", "xzx", "yxy", "yzy", "zxz", "zyz"]
@@ -48,9 +47,13 @@ def test_quat_to_rotvec_random():
 def test_rotvec_to_quat_random():
     r = random_rotvecs(10_000, max_angle=3 * np.pi)  # beyond π too: scipy returns w < 0 there
     assert np.abs(R.rotvec_to_quat(r) - Rotation.from_rotvec(r).as_quat()).max() <= TOL
-    assert np.abs(
-        R.rotvec_to_quat(r, scalar_first=True) - Rotation.from_rotvec(r).as_quat(scalar_first=True)
-    ).max() <= TOL
+    assert (
+        np.abs(
+            R.rotvec_to_quat(r, scalar_first=True)
+            - Rotation.from_rotvec(r).as_quat(scalar_first=True)
+        ).max()
+        <= TOL
+    )
 
 
 def test_matrix_round_trip_random():
@@ -155,8 +158,10 @@ def test_angles_near_pi():
         (Rotation.from_rotvec(r).as_matrix(), "matrix"),
     ]:
         ours = R.to_rotvec(x, repr_)
-        peer = Rotation.from_quat(x).as_rotvec() if repr_ == "quat_xyzw" else (
-            Rotation.from_matrix(x).as_rotvec()
+        peer = (
+            Rotation.from_quat(x).as_rotvec()
+            if repr_ == "quat_xyzw"
+            else (Rotation.from_matrix(x).as_rotvec())
         )
         assert np.abs(ours - peer).max() <= TOL
         assert np.abs(ours - r).max() <= 1e-9  # and both are close to the truth
@@ -225,10 +230,14 @@ def test_nearly_orthonormal_matrices_are_projected_like_scipy():
     m = Rotation.from_rotvec(r).as_matrix()
     for noise in [1e-14, 1e-9, 1e-6, 1e-3]:
         noisy = m + rng.normal(scale=noise, size=m.shape)
-        assert np.abs(R.matrix_to_rotvec(noisy) - Rotation.from_matrix(noisy).as_rotvec()).max() <= TOL
+        assert (
+            np.abs(R.matrix_to_rotvec(noisy) - Rotation.from_matrix(noisy).as_rotvec()).max() <= TOL
+        )
     # Far from orthonormal but det > 0: still the nearest rotation (polar factor).
     skewed = m @ np.diag([1.0, 2.0, 0.5])
-    assert np.abs(R.matrix_to_rotvec(skewed) - Rotation.from_matrix(skewed).as_rotvec()).max() <= TOL
+    assert (
+        np.abs(R.matrix_to_rotvec(skewed) - Rotation.from_matrix(skewed).as_rotvec()).max() <= TOL
+    )
 
 
 # --- arrays: dtypes, layouts, shapes -----------------------------------------------------------

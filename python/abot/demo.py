@@ -6,10 +6,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
-from abot.robots import ARMS, arm_urdf
 from abot_core.kinematics import Chain, delta_eef, integrate_deltas
 from abot_core.rotation import rotvec_to_matrix
+
+from abot.robots import ARMS, arm_urdf
 
 
 def smooth_trajectory(chain: Chain, steps: int, seed: int) -> np.ndarray:
@@ -90,14 +90,18 @@ def run(arm: str = "panda", steps: int = 2000, seed: int = 0) -> int:
         "re-integrated rotation (max |ΔR|)": np.abs(rotvec_to_matrix(back_rv) - pin_rot).max(),
     }
     tolerance = 1e-9
-    print(f"{steps} steps, {chain.dof} joints; step length up to "
-          f"{np.linalg.norm(deltas[:, :3], axis=1).max() * 1000:.2f} mm, "
-          f"{np.linalg.norm(deltas[:, 3:], axis=1).max():.4f} rad")
+    print(
+        f"{steps} steps, {chain.dof} joints; step length up to "
+        f"{np.linalg.norm(deltas[:, :3], axis=1).max() * 1000:.2f} mm, "
+        f"{np.linalg.norm(deltas[:, 3:], axis=1).max():.4f} rad"
+    )
     print(f"{'vs Pinocchio':36s} {'max abs error':>14s}")
     for name, err in errors.items():
         print(f"{name:36s} {err:14.2e}")
-    print(f"time: abot_core FK + deltas {ours_s * 1e3:.2f} ms, Pinocchio from Python "
-          f"{pin_s * 1e3:.1f} ms ({pin_s / ours_s:.0f}x)")
+    print(
+        f"time: abot_core FK + deltas {ours_s * 1e3:.2f} ms, Pinocchio from Python "
+        f"{pin_s * 1e3:.1f} ms ({pin_s / ours_s:.0f}x)"
+    )
     worst = max(errors.values())
     verdict = "agree" if worst <= tolerance else "DISAGREE"
     print(f"abot_core and Pinocchio {verdict} to {worst:.1e} (tolerance {tolerance:.0e})")
