@@ -50,10 +50,13 @@ lint: $(BUILD) ## rustfmt, clippy, ruff, mypy stubtest
 	$(PY) -m mypy.stubtest abot_core
 
 FUZZ_SECONDS ?= 60
+# New inputs go to fuzz/work (ignored); the committed corpus seeds the run and is what the tests
+# replay. RUSTC_BOOTSTRAP lets cargo-fuzz's nightly flags through the stable toolchain.
 fuzz: ## fuzz the URDF parser with cargo-fuzz for FUZZ_SECONDS (installs cargo-fuzz)
 	command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
-	cd crates/abot-kinematics/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run urdf_parse -- \
-	    -max_total_time=$(FUZZ_SECONDS) corpus/urdf_parse
+	mkdir -p crates/abot-kinematics/fuzz/work
+	cd crates/abot-kinematics/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run urdf_parse \
+	    work corpus/urdf_parse -- -max_total_time=$(FUZZ_SECONDS)
 
 clean: ## remove build outputs and the virtual environment
 	cargo clean
