@@ -148,3 +148,30 @@ sys.exit(os.waitstatus_to_exitcode(status))
 
 def test_robots_dir_is_found():
     assert (robots_dir() / ARMS["panda"].urdf).is_file()
+
+
+def test_fk_releases_the_gil():
+    """While fk runs in a worker thread, the main thread keeps running Python code."""
+    import threading
+    import time
+
+    chain = Chain.from_urdf(arm_urdf("panda"), "panda_link0", "panda_hand")
+    q = rng.uniform(-1, 1, size=(1_000_000, 7))
+    span: dict[str, float] = {}
+
+    def work() -> None:
+        span["start"] = time.perf_counter()
+        chain.fk(q)
+        span["end"] = time.perf_counter()
+
+    worker = threading.Thread(target=work)
+    ticks = []
+    worker.start()
+    while worker.is_alive():
+        ticks.append(time.perf_counter())
+    worker.join()
+    # Held for the call, the GIL would leave one gap in the ticks as long as the call itself;
+    # released, the main thread ticks all along it (gaps are scheduler slices).
+    inside = [span["start"]] + [t for t in ticks if span["start"] < t < span["end"]] + [span["end"]]
+    largest_gap = max(b - a for a, b in zip(inside, inside[1:], strict=False))
+    assert largest_gap < 0.5 * (span["end"] - span["start"])
