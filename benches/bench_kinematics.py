@@ -14,12 +14,13 @@ import platform
 import time
 from collections.abc import Callable
 
-import abot_core
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+import abot_core
 from abot.robots import ARMS, arm_urdf
 from abot_core import rotation as R
 from abot_core.kinematics import Chain, delta_eef
-from scipy.spatial.transform import Rotation
 
 
 def best(fn: Callable[[], object], repeat: int) -> float:

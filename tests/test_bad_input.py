@@ -1,13 +1,14 @@
 """Bad input raises a clear exception (class and key words checked), never a crash or garbage."""
 
-import abot_core
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import abot_core
 from abot.robots import arm_urdf
 from abot_core import rotation as R
 from abot_core.kinematics import Chain, delta_eef, integrate_deltas, rebase_deltas
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 ARM = """<robot name="a">
   <link name="base"/><link name="l1"/><link name="tip"/>

@@ -11,9 +11,10 @@ import sys
 import numpy as np
 import pinocchio as pin
 import pytest
+from scipy.spatial.transform import Rotation
+
 from abot.robots import ARMS, arm_urdf, robots_dir
 from abot_core.kinematics import Chain
-from scipy.spatial.transform import Rotation
 
 N = 10_000
 rng = np.random.default_rng(3)

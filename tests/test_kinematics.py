@@ -5,9 +5,10 @@ Tolerance: 1e-12 absolute for deltas; 1e-9 for re-integrating 1,000 steps (the i
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from abot_core import rotation as R
 from abot_core.kinematics import delta_eef, integrate_deltas, rebase_deltas
-from scipy.spatial.transform import Rotation
 
 TOL = 1e-12
 rng = np.random.default_rng(7)

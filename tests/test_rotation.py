@@ -6,10 +6,11 @@ relative accuracy, since an absolute bar says nothing about a 1e-300 rad rotatio
 
 import numpy as np
 import pytest
-from abot_core import rotation as R
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
+
+from abot_core import rotation as R
 
 TOL = 1e-12
 SEQS = ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx", "xyx", "xzx", "yxy", "yzy", "zxz", "zyz"]

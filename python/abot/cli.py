@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Sequence
 
 
@@ -19,8 +20,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo.add_argument("--steps", type=int, default=2000, help="trajectory length")
     demo.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    if args.command == "demo":
-        from abot.demo import run
+    try:
+        if args.command == "demo":
+            from abot.demo import run
 
-        return run(arm=args.arm, steps=args.steps, seed=args.seed)
+            return run(arm=args.arm, steps=args.steps, seed=args.seed)
+    except FileNotFoundError as e:
+        print(f"abot: error: {e}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as e:
+        hint = " (pip install pin==4.1.0)" if e.name == "pinocchio" else ""
+        print(f"abot: error: {e}{hint}", file=sys.stderr)
+        return 2
     return 2

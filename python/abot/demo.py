@@ -6,10 +6,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from abot_core.kinematics import Chain, delta_eef, integrate_deltas
-from abot_core.rotation import rotvec_to_matrix
 
 from abot.robots import ARMS, arm_urdf
+from abot_core.kinematics import Chain, delta_eef, integrate_deltas
+from abot_core.rotation import rotvec_to_matrix
 
 
 def smooth_trajectory(chain: Chain, steps: int, seed: int) -> np.ndarray:
@@ -64,6 +64,8 @@ def run(arm: str = "panda", steps: int = 2000, seed: int = 0) -> int:
     The re-integrated rows rebuild the whole trajectory from its first pose and the deltas
     (``integrate_deltas``), so they show how round-off accumulates over ``steps`` steps.
     """
+    if arm not in ARMS:
+        raise FileNotFoundError(f"no arm {arm!r}; choose one of {sorted(ARMS)}")
     spec = ARMS[arm]
     urdf = str(arm_urdf(arm))
     chain = Chain.from_urdf(urdf, spec.base_link, spec.tip_link)
