@@ -68,6 +68,19 @@ def test_nan_and_inf_name_the_first_bad_index():
     # scalar-first: the component is counted as the caller laid it out.
     with pytest.raises(ValueError, match=r"q\[0\]: non-finite value NaN at component 0"):
         R.quat_to_rotvec(np.array([[np.nan, 0, 0, 1.0]]), scalar_first=True)
+    with pytest.raises(ValueError, match=r"q\[0\]: non-finite value NaN at component 0"):
+        R.quat_to_rotvec(np.array([[np.nan, np.nan, 0, 1.0]]), scalar_first=True)
+    with pytest.raises(ValueError, match=r"x\[0\]: non-finite value NaN at component 0"):
+        R.to_rotvec(np.array([[np.nan, np.nan, 0, 1.0]]), "quat_wxyz")
+
+
+def test_overflowing_rotation_vectors():
+    with pytest.raises(ValueError, match=r"r\[1\]: the rotation vector's norm overflows"):
+        R.rotvec_to_quat(np.array([[0.0, 0, 0], [1.5e308, 1.5e308, 0]]))
+    d = np.zeros((3, 6))
+    d[2, 3:5] = 1.5e308
+    with pytest.raises(ValueError, match=r"deltas\[2\]: the rotation vector's norm overflows"):
+        integrate_deltas(np.zeros(3), np.zeros(3), d, repr="rotvec")
 
 
 def test_zero_norm_quaternion():
@@ -167,6 +180,10 @@ def test_malformed_urdf_names_file_and_element(tmp_path):
         Chain.from_urdf(ARM, "base", "tip", tcp=([0, 0], [0, 0, 0]))
     with pytest.raises(TypeError, match="path_or_xml"):
         Chain.from_urdf(42, "base", "tip")
+    with pytest.raises(abot_core.UrdfError, match="no movable joint"):
+        Chain.from_urdf(ARM, "l1", "l1")
+    # XML text with a byte-order mark is still XML, not a path.
+    assert Chain.from_urdf("\ufeff" + ARM, "base", "tip").dof == 2
 
 
 def test_mimic_joint_on_the_chain_is_refused():

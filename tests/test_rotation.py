@@ -316,3 +316,21 @@ def test_quat_to_rotvec_matches_scipy_property(v):
         assert angle_between(ours, peer) <= TOL
     else:
         assert np.abs(ours - peer).max() <= TOL
+
+
+def test_extreme_matrix_scales_give_the_rotation():
+    m = Rotation.from_rotvec(random_rotvecs(100)).as_matrix()
+    for scale in [1e-200, 1e160, 1e300]:
+        assert np.abs(R.matrix_to_rotvec(m * scale) - Rotation.from_matrix(m).as_rotvec()).max() <= TOL
+    assert np.array_equal(R.matrix_to_rotvec(np.eye(3) * 1e300), np.zeros(3))
+
+
+def test_other_float_layouts_are_converted():
+    q = rng.normal(size=(50, 4))
+    expected = R.quat_to_rotvec(q)
+    assert np.abs(R.quat_to_rotvec(q.astype(">f8")) - expected).max() == 0
+    assert R.quat_to_rotvec(q.astype(">f8")).dtype == np.float64
+    half = q.astype(np.float16)
+    assert np.abs(R.quat_to_rotvec(half) - R.quat_to_rotvec(half.astype(np.float64))).max() == 0
+    view = np.broadcast_to(q[0], (1000, 4))
+    assert np.array_equal(R.quat_to_rotvec(view), np.tile(expected[0], (1000, 1)))

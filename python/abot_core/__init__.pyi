@@ -1,3 +1,4 @@
+from abot_core import codec as codec
 from abot_core import kinematics as kinematics
 from abot_core import rotation as rotation
 
@@ -5,6 +6,7 @@ __all__ = [
     "AbotError",
     "UrdfError",
     "__version__",
+    "codec",
     "get_parallelism",
     "kinematics",
     "rotation",

@@ -57,8 +57,14 @@ def euler_to_rotvec(e: _In, seq: str) -> _Array:
 
 def rotvec_to_euler(r: _In, seq: str) -> _Array:
     """Euler angles (..., 3) in radians: first and third in [-π, π], the second in [0, π]
-    (symmetric sequences) or [-π/2, π/2]. Exact up to gimbal lock; exactly at it the third
-    angle is 0, as scipy (which warns; this does not)."""
+    (symmetric sequences) or [-π/2, π/2].
+
+    The decomposition reproduces the rotation to round-off everywhere, gimbal lock included.
+    Within about 1e-7 rad of gimbal lock only the sum (or difference) of the first and third
+    angles is well defined, and how it is split is round-off; scipy instead sets the third angle
+    to 0 there (and warns), losing up to 1e-7 rad of accuracy. Angles can therefore differ from
+    scipy's near gimbal lock while the rotations agree; exactly at it the third angle is 0.
+    """
 
 def rot6d_to_rotvec(x: _In) -> _Array:
     """Rotation vectors (..., 3) of 6-D rotations (..., 6) = [R[:, 0], R[:, 1]], made

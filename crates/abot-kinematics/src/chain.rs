@@ -69,31 +69,7 @@ impl Chain {
                 ));
             }
         }
-        let parent_of: HashMap<&str, usize> = urdf
-            .joints
-            .iter()
-            .enumerate()
-            .map(|(i, j)| (j.child.as_str(), i))
-            .collect();
-        let mut path = Vec::new();
-        let mut link = tip_link;
-        while link != base_link {
-            let Some(&j) = parent_of.get(link) else {
-                return Err(err(
-                    format!("tip_link {tip_link:?}"),
-                    format!("not connected to base_link {base_link:?}: walking up from the tip ends at the root link {link:?}"),
-                ));
-            };
-            if path.len() > urdf.joints.len() {
-                return Err(err(
-                    format!("link {link:?}"),
-                    "the joints form a cycle".into(),
-                ));
-            }
-            path.push(j);
-            link = &urdf.joints[j].parent;
-        }
-        path.reverse();
+        let path = joint_path(urdf, base_link, tip_link)?;
 
         let mut segments = Vec::new();
         let (mut joint_names, mut limits) = (Vec::new(), Vec::new());
@@ -133,6 +109,12 @@ impl Chain {
             joint_names.push(j.name.clone());
             limits.push(j.limit.unwrap_or((f64::NEG_INFINITY, f64::INFINITY)));
             acc = Pose::IDENTITY;
+        }
+        if segments.is_empty() {
+            return Err(err(
+                format!("tip_link {tip_link:?}"),
+                format!("the chain from base_link {base_link:?} has no movable joint"),
+            ));
         }
         if let Some((xyz, rpy)) = tcp {
             if !xyz.iter().chain(&rpy).all(|v| v.is_finite()) {
@@ -236,4 +218,39 @@ impl Chain {
         }
         Ok((pos, quat))
     }
+}
+
+/// Indices of the joints from `base_link` down to `tip_link`.
+fn joint_path(urdf: &Urdf, base_link: &str, tip_link: &str) -> Result<Vec<usize>> {
+    let err = |element: String, message: String| KinError::Urdf {
+        source_name: urdf.source_name.clone(),
+        element,
+        message,
+    };
+    let parent_of: HashMap<&str, usize> = urdf
+        .joints
+        .iter()
+        .enumerate()
+        .map(|(i, j)| (j.child.as_str(), i))
+        .collect();
+    let mut path = Vec::new();
+    let mut link = tip_link;
+    while link != base_link {
+        let Some(&j) = parent_of.get(link) else {
+            return Err(err(
+                format!("tip_link {tip_link:?}"),
+                format!("not connected to base_link {base_link:?}: walking up from the tip ends at the root link {link:?}"),
+            ));
+        };
+        if path.len() > urdf.joints.len() {
+            return Err(err(
+                format!("link {link:?}"),
+                "the joints form a cycle".into(),
+            ));
+        }
+        path.push(j);
+        link = &urdf.joints[j].parent;
+    }
+    path.reverse();
+    Ok(path)
 }

@@ -25,6 +25,9 @@ pub enum Fault {
         /// The determinant found.
         det: f64,
     },
+    /// A rotation vector whose norm overflows a float.
+    #[error("the rotation vector's norm overflows (angle not finite)")]
+    Overflow,
     /// The SVD that projects a matrix onto the rotations did not converge.
     #[error("the SVD projecting this matrix onto the rotations did not converge")]
     NoConvergence,

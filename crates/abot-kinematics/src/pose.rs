@@ -184,6 +184,15 @@ pub fn integrate_deltas(
     check_len("deltas", deltas, batch * n * 6, "batch x N x 6")?;
     check_finite_items("pos0", pos0, 3)?;
     check_finite_items("deltas", deltas, 6)?;
+    // The rotation parts must be valid rotation vectors too (no overflowing norm).
+    to_quats(
+        "deltas",
+        &deltas
+            .chunks_exact(6)
+            .flat_map(|d| [d[3], d[4], d[5]])
+            .collect::<Vec<_>>(),
+        Repr::Rotvec,
+    )?;
     let q0 = to_quats("rot0", rot0, repr)?;
     let poses = map_items(batch, (n + 1) * 6, |b, o| {
         let (p_start, q_start) = (vec_at(pos0, b), quat_at(&q0, b));

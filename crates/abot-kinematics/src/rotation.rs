@@ -242,6 +242,9 @@ fn nearest_rotation(m: &Mat3) -> Result<Mat3, Fault> {
         return Err(Fault::NoConvergence);
     };
     let r = u * v_t;
+    if r.iter().any(|v| !v.is_finite()) {
+        return Err(Fault::NoConvergence);
+    }
     Ok(std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])))
 }
 
@@ -279,6 +282,16 @@ pub(crate) fn orthogonal_quat(m: &Mat3) -> Quat {
 /// the nearest rotation. A determinant ≤ 0 is an error.
 pub fn matrix_to_quat(m: &Mat3) -> Result<Quat, Fault> {
     check_finite(m.as_flattened())?;
+    // A positive scale does not change the rotation; far from 1 it would overflow the
+    // determinant and the SVD, so bring such matrices back to unit size first.
+    let big = m.as_flattened().iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+    let scaled;
+    let m = if big > 1e100 || (big < 1e-100 && big > 0.0) {
+        scaled = m.map(|row| row.map(|v| v / big));
+        &scaled
+    } else {
+        m
+    };
     let det = det3(m);
     if det.is_nan() || det <= 0.0 {
         return Err(Fault::NonPositiveDet { det });
@@ -511,17 +524,18 @@ impl Repr {
         match self {
             Self::Rotvec => {
                 check_finite(x)?;
-                Ok(rotvec_to_quat([x[0], x[1], x[2]]))
+                let r = [x[0], x[1], x[2]];
+                if r.iter().any(|v| v.abs() > 1e150) && !norm3(r).is_finite() {
+                    return Err(Fault::Overflow);
+                }
+                Ok(rotvec_to_quat(r))
             }
             Self::QuatXyzw => quat_normalize([x[0], x[1], x[2], x[3]]),
-            Self::QuatWxyz => quat_normalize([x[1], x[2], x[3], x[0]]).map_err(|f| match f {
-                // Report the component as the caller laid it out (w first).
-                Fault::NonFinite { component, value } => Fault::NonFinite {
-                    component: (component + 1) % 4,
-                    value,
-                },
-                other => other,
-            }),
+            Self::QuatWxyz => {
+                // Check in the caller's layout so that the first bad component is named.
+                check_finite(&x[..4])?;
+                quat_normalize([x[1], x[2], x[3], x[0]])
+            }
             Self::Matrix => {
                 let m = [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]];
                 matrix_to_quat(&m)

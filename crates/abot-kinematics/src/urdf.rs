@@ -190,6 +190,32 @@ impl Ctx<'_> {
         Ok(Some(v))
     }
 
+    /// `<origin xyz rpy>` or, as URDF 1.1 allows, `<origin xyz quat_xyzw>`.
+    fn origin(&self, o: roxmltree::Node<'_, '_>, owner: &str) -> Result<Pose> {
+        let xyz = self.vec3(o, "xyz", [0.0; 3], owner)?;
+        let Some(text) = o.attribute("quat_xyzw") else {
+            return Ok(Pose::from_xyz_rpy(
+                xyz,
+                self.vec3(o, "rpy", [0.0; 3], owner)?,
+            ));
+        };
+        let here = format!("{owner} <origin> (line {})", self.line(o));
+        if o.attribute("rpy").is_some() {
+            return Err(self.err(&here, "give rpy or quat_xyzw, not both"));
+        }
+        let words: Vec<&str> = text.split_whitespace().collect();
+        let q: Vec<f64> = words.iter().filter_map(|w| w.parse().ok()).collect();
+        if words.len() != 4 || q.len() != 4 {
+            return Err(self.err(&here, format!("quat_xyzw=\"{text}\": expected 4 numbers")));
+        }
+        let q = crate::rotation::quat_normalize([q[0], q[1], q[2], q[3]])
+            .map_err(|f| self.err(&here, format!("quat_xyzw=\"{text}\": {f}")))?;
+        Ok(Pose {
+            r: quat_to_matrix(q),
+            p: xyz,
+        })
+    }
+
     fn joint(&self, node: roxmltree::Node<'_, '_>) -> Result<Joint> {
         let line = self.line(node);
         let name = node
@@ -227,13 +253,16 @@ impl Ctx<'_> {
         let parent = link_of("parent")?;
         let child = link_of("child")?;
         let origin = match child_el("origin") {
-            Some(o) => Pose::from_xyz_rpy(
-                self.vec3(o, "xyz", [0.0; 3], &owner)?,
-                self.vec3(o, "rpy", [0.0; 3], &owner)?,
-            ),
+            Some(o) => self.origin(o, &owner)?,
             None => Pose::IDENTITY,
         };
         let mut axis = match child_el("axis") {
+            Some(a) if a.attribute("xyz").is_none() => {
+                return Err(self.err(
+                    &here,
+                    format!("<axis> (line {}) has no xyz attribute", self.line(a)),
+                ));
+            }
             Some(a) => self.vec3(a, "xyz", [1.0, 0.0, 0.0], &owner)?,
             None => [1.0, 0.0, 0.0],
         };
@@ -329,34 +358,7 @@ impl Urdf {
                 _ => {}
             }
         }
-        let mut joint_line: HashMap<&str, u32> = HashMap::new();
-        let mut parent_of: HashMap<&str, &Joint> = HashMap::new();
-        for j in &joints {
-            let here = format!("joint {:?} (line {})", j.name, j.line);
-            if let Some(first) = joint_line.insert(&j.name, j.line) {
-                return Err(ctx.err(
-                    here,
-                    format!("duplicate joint name (first defined on line {first})"),
-                ));
-            }
-            for (role, link) in [("parent", &j.parent), ("child", &j.child)] {
-                if !link_line.contains_key(link.as_str()) {
-                    return Err(ctx.err(here, format!("{role} link {link:?} is not defined")));
-                }
-            }
-            if j.parent == j.child {
-                return Err(ctx.err(here, "parent and child are the same link"));
-            }
-            if let Some(other) = parent_of.insert(&j.child, j) {
-                return Err(ctx.err(
-                    here,
-                    format!(
-                        "link {:?} is already the child of joint {:?}; a URDF must be a tree",
-                        j.child, other.name
-                    ),
-                ));
-            }
-        }
+        check_tree(&ctx, &links, &link_line, &joints)?;
         Ok(Self {
             source_name: source_name.to_owned(),
             links,
@@ -384,4 +386,74 @@ pub fn fuzz_one(data: &[u8]) {
             }
         }
     }
+}
+
+/// urdfdom's structural rules: joint names unique, links defined, one parent per link, one root
+/// link, no cycles.
+fn check_tree(
+    ctx: &Ctx<'_>,
+    links: &[String],
+    link_line: &HashMap<String, u32>,
+    joints: &[Joint],
+) -> Result<()> {
+    let mut joint_line: HashMap<&str, u32> = HashMap::new();
+    let mut parent_of: HashMap<&str, &Joint> = HashMap::new();
+    for j in joints {
+        let here = format!("joint {:?} (line {})", j.name, j.line);
+        if let Some(first) = joint_line.insert(&j.name, j.line) {
+            return Err(ctx.err(
+                here,
+                format!("duplicate joint name (first defined on line {first})"),
+            ));
+        }
+        for (role, link) in [("parent", &j.parent), ("child", &j.child)] {
+            if !link_line.contains_key(link.as_str()) {
+                return Err(ctx.err(here, format!("{role} link {link:?} is not defined")));
+            }
+        }
+        if j.parent == j.child {
+            return Err(ctx.err(here, "parent and child are the same link"));
+        }
+        if let Some(other) = parent_of.insert(&j.child, j) {
+            return Err(ctx.err(
+                here,
+                format!(
+                    "link {:?} is already the child of joint {:?}; a URDF must be a tree",
+                    j.child, other.name
+                ),
+            ));
+        }
+    }
+    // urdfdom's rules: one root link, and no cycles (each link reaches the root).
+    let roots: Vec<&String> = links
+        .iter()
+        .filter(|l| !parent_of.contains_key(l.as_str()))
+        .collect();
+    if roots.len() != 1 && !links.is_empty() {
+        let names = roots
+            .iter()
+            .map(|l| format!("{l:?}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        let message = if roots.is_empty() {
+            "every link has a parent: the joints form a cycle".to_owned()
+        } else {
+            format!("a URDF has one root link; these have no parent: {names}")
+        };
+        return Err(ctx.err("robot", message));
+    }
+    for start in links {
+        let (mut link, mut steps) = (start.as_str(), 0);
+        while let Some(j) = parent_of.get(link) {
+            steps += 1;
+            if steps > joints.len() {
+                return Err(ctx.err(
+                    format!("link {start:?}"),
+                    "the joints above this link form a cycle",
+                ));
+            }
+            link = &j.parent;
+        }
+    }
+    Ok(())
 }

@@ -131,28 +131,70 @@ fn errors_name_the_file_and_the_element() {
 
 #[test]
 fn links_that_do_not_connect() {
-    let xml = ARM.replace("</robot>", r#"<link name="loose"/></robot>"#);
-    let u = Urdf::parse(&xml, "test.urdf").unwrap();
-    let msg = Chain::new(&u, "base", "loose", None)
-        .unwrap_err()
-        .to_string();
-    assert!(msg.contains("not connected to base_link \"base\""), "{msg}");
+    let u = Urdf::parse(ARM, "test.urdf").unwrap();
     let msg = Chain::new(&u, "tip", "base", None).unwrap_err().to_string();
-    assert!(msg.contains("not connected"), "{msg}");
+    assert!(msg.contains("not connected to base_link \"tip\""), "{msg}");
     let msg = Chain::new(&u, "base", "nope", None)
         .unwrap_err()
         .to_string();
     assert!(msg.contains("no such link"), "{msg}");
+    let msg = Chain::new(&u, "l2", "l2", None).unwrap_err().to_string();
+    assert!(msg.contains("no movable joint"), "{msg}");
+    // A second root (a link no joint attaches) is refused, as urdfdom does.
+    let xml = ARM.replace("</robot>", r#"<link name="loose"/></robot>"#);
+    let msg = Urdf::parse(&xml, "test.urdf").unwrap_err().to_string();
+    assert!(
+        msg.contains("one root link; these have no parent: \"base\", \"loose\""),
+        "{msg}"
+    );
 }
 
 #[test]
-fn a_cycle_is_refused_not_followed_forever() {
-    let xml = r#"<robot name="c"><link name="a"/><link name="b"/><link name="z"/>
+fn a_cycle_is_refused() {
+    let xml = r#"<robot name="c"><link name="r"/><link name="a"/><link name="b"/>
+      <joint name="ra" type="fixed"><parent link="r"/><child link="z"/></joint>
+      <joint name="ab" type="fixed"><parent link="a"/><child link="b"/></joint>
+      <joint name="ba" type="fixed"><parent link="b"/><child link="a"/></joint></robot>"#
+        .replace(r#"<child link="z"/>"#, r#"<child link="r"/>"#);
+    let msg = Urdf::parse(&xml, "cycle.urdf").unwrap_err().to_string();
+    assert!(msg.contains("cycle"), "{msg}");
+    let two = r#"<robot name="c"><link name="a"/><link name="b"/>
       <joint name="ab" type="fixed"><parent link="a"/><child link="b"/></joint>
       <joint name="ba" type="fixed"><parent link="b"/><child link="a"/></joint></robot>"#;
-    let u = Urdf::parse(xml, "cycle.urdf").unwrap();
-    let msg = Chain::new(&u, "z", "b", None).unwrap_err().to_string();
+    let msg = Urdf::parse(two, "cycle.urdf").unwrap_err().to_string();
     assert!(msg.contains("cycle"), "{msg}");
+}
+
+#[test]
+fn origin_quaternions_and_axes_without_xyz() {
+    // URDF 1.1 allows quat_xyzw instead of rpy; both must agree.
+    let rpy = ARM.replace(r#"rpy="0.3 0.2 0.1""#, r#"rpy="0 0 1.5707963267948966""#);
+    let quat = ARM.replace(
+        r#"rpy="0.3 0.2 0.1""#,
+        r#"quat_xyzw="0 0 0.7071067811865476 0.7071067811865476""#,
+    );
+    let (a, b) = (
+        Urdf::parse(&rpy, "a").unwrap(),
+        Urdf::parse(&quat, "b").unwrap(),
+    );
+    let (ca, cb) = (
+        Chain::new(&a, "base", "tip", None).unwrap(),
+        Chain::new(&b, "base", "tip", None).unwrap(),
+    );
+    let (ta, tb) = (ca.fk_one(&[0.4, -0.3, 0.1]), cb.fk_one(&[0.4, -0.3, 0.1]));
+    for i in 0..3 {
+        assert!((ta.p[i] - tb.p[i]).abs() < 1e-15);
+    }
+    let both = ARM.replace(r#"rpy="0.3 0.2 0.1""#, r#"rpy="0 0 1" quat_xyzw="0 0 0 1""#);
+    assert!(urdf_error(&both).contains("not both"));
+    let bad = ARM.replace(r#"rpy="0.3 0.2 0.1""#, r#"quat_xyzw="0 0 0 0""#);
+    assert!(urdf_error(&bad).contains("zero-norm"));
+    let no_xyz = ARM.replace(r#"<axis xyz="0 1 1"/>"#, "<axis/>");
+    assert!(
+        urdf_error(&no_xyz).contains("<axis> (line 11) has no xyz attribute"),
+        "{}",
+        urdf_error(&no_xyz)
+    );
 }
 
 /// Every file of the fuzzing corpus parses or fails with an error; none may panic.

@@ -3,8 +3,8 @@
 use crate::error::{type_error, AbotError};
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{
-    IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray,
-    PyUntypedArrayMethods,
+    IntoPyArray, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn,
+    PyUntypedArray, PyUntypedArrayMethods,
 };
 use pyo3::prelude::*;
 use std::borrow::Cow;
@@ -39,13 +39,16 @@ impl<'py> Input<'py> {
             });
         }
         if let Ok(a) = obj.cast::<PyUntypedArray>() {
-            return Err(type_error(
-                name,
-                format!(
-                    "expected a float32 or float64 array, got dtype {}",
-                    a.dtype()
-                ),
-            ));
+            // Other float layouts (float16, non-native byte order) convert without loss.
+            if a.dtype().kind() != b'f' {
+                return Err(type_error(
+                    name,
+                    format!(
+                        "expected a float32 or float64 array, got dtype {}",
+                        a.dtype()
+                    ),
+                ));
+            }
         }
         let py = obj.py();
         let converted = py
@@ -74,18 +77,33 @@ impl<'py> Input<'py> {
         matches!(self.held, Held::F32(_))
     }
 
-    /// The values in C order as float64: borrowed for contiguous float64, copied otherwise.
-    pub fn values(&self) -> Cow<'_, [f64]> {
-        match &self.held {
+    /// The values in C order as float64: borrowed for contiguous float64, copied otherwise
+    /// (a `MemoryError` if the copy does not fit, e.g. a huge broadcast view).
+    pub fn values(&self) -> PyResult<Cow<'_, [f64]>> {
+        fn copy<T: Copy>(
+            view: &numpy::ndarray::ArrayViewD<'_, T>,
+            f: impl Fn(T) -> f64,
+        ) -> PyResult<Vec<f64>> {
+            let mut v = Vec::new();
+            v.try_reserve_exact(view.len()).map_err(|_| {
+                pyo3::exceptions::PyMemoryError::new_err(format!(
+                    "cannot copy {} values",
+                    view.len()
+                ))
+            })?;
+            v.extend(view.iter().map(|&x| f(x)));
+            Ok(v)
+        }
+        Ok(match &self.held {
             Held::F64(a) => {
                 let view = a.as_array();
                 match view.to_slice() {
                     Some(s) => Cow::Borrowed(s),
-                    None => Cow::Owned(view.iter().copied().collect()),
+                    None => Cow::Owned(copy(&view, |x| x)?),
                 }
             }
-            Held::F32(a) => Cow::Owned(a.as_array().iter().map(|&v| f64::from(v)).collect()),
-        }
+            Held::F32(a) => Cow::Owned(copy(&a.as_array(), f64::from)?),
+        })
     }
 
     /// Checks that the trailing dims equal `tail` and returns the leading dims.

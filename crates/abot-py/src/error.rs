@@ -1,5 +1,6 @@
 //! The one place where core errors become Python exceptions.
 
+use abot_codec::CodecError;
 use abot_kinematics::KinError;
 use pyo3::create_exception;
 use pyo3::exceptions::{PyTypeError, PyValueError};
@@ -56,4 +57,13 @@ pub fn to_py(err: KinError, shapes: Shapes<'_>) -> PyErr {
 /// A `TypeError` naming the argument.
 pub fn type_error(arg: &str, message: impl std::fmt::Display) -> PyErr {
     PyTypeError::new_err(format!("{arg}: {message}"))
+}
+
+/// Maps a codec error to `AbotError` (a `ValueError`); kinematics errors inside it keep their
+/// own mapping.
+pub fn codec_to_py(err: CodecError) -> PyErr {
+    match err {
+        CodecError::Kinematics(e) => to_py(e, &[]),
+        e => AbotError::new_err(e.to_string()),
+    }
 }

@@ -54,7 +54,7 @@ pub fn delta_eef<'py>(
         ));
     };
     let batch: usize = batch_shape.iter().product();
-    let (p, r) = (pos.values(), rot.values());
+    let (p, r) = (pos.values()?, rot.values()?);
     let out = py.detach(|| pose::delta_eef(&p, &r, batch, t, repr, frame, mode));
     let out = core(out, &[("pos", &lp), ("rot", &lr)])?;
     output(
@@ -99,7 +99,7 @@ pub fn integrate_deltas<'py>(
     };
     same_lead(&pos0, &lp, &deltas, ld_batch)?;
     let batch: usize = lp.iter().product();
-    let (p, r, d) = (pos0.values(), rot0.values(), deltas.values());
+    let (p, r, d) = (pos0.values()?, rot0.values()?, deltas.values()?);
     let out = py.detach(|| pose::integrate_deltas(&p, &r, &d, batch, n, repr, frame, mode));
     let (pos, rv) = core(out, &[("pos0", &lp), ("rot0", &lr), ("deltas", &ld)])?;
     let shape = join(&lp, &[n + 1, 3]);
@@ -129,7 +129,7 @@ pub fn rebase_deltas<'py>(
     let ld = deltas.lead(&[6], "deltas")?;
     let lr = rot.lead(&tail(repr), "rotations")?;
     same_lead(&deltas, &ld, &rot, &lr)?;
-    let (d, r) = (deltas.values(), rot.values());
+    let (d, r) = (deltas.values()?, rot.values()?);
     let out = py.detach(|| pose::rebase_deltas(&d, &r, repr, src, dst));
     let out = core(out, &[("deltas", &ld), ("rot", &lr)])?;
     output(py, out, &join(&ld, &[6]), deltas.is_f32() && rot.is_f32())
@@ -170,8 +170,14 @@ impl Chain {
         };
         let urdf = if let Ok(s) = path_or_xml.cast::<PyString>() {
             let s = s.to_str()?;
-            if s.trim_start().starts_with('<') {
-                core(Urdf::parse(s, "<string>"), &[])?
+            if s.trim_start_matches('\u{feff}')
+                .trim_start()
+                .starts_with('<')
+            {
+                core(
+                    Urdf::parse(s.trim_start_matches('\u{feff}'), "<string>"),
+                    &[],
+                )?
             } else {
                 core(py.detach(|| Urdf::from_file(std::path::Path::new(s))), &[])?
             }
@@ -229,7 +235,7 @@ impl Chain {
     /// q (..., dof). Runs in parallel without the GIL for large batches.
     fn fk<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let (q, lead, n) = self.joints(q)?;
-        let values = q.values();
+        let values = q.values()?;
         let out = core(py.detach(|| self.inner.fk(&values, n)), &[("q", &lead)])?;
         output(py, out, &join(&lead, &[4, 4]), q.is_f32())
     }
@@ -242,7 +248,7 @@ impl Chain {
         q: &Bound<'py, PyAny>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
         let (q, lead, n) = self.joints(q)?;
-        let values = q.values();
+        let values = q.values()?;
         let (pos, quat) = core(
             py.detach(|| self.inner.fk_pos_quat(&values, n)),
             &[("q", &lead)],

@@ -1,8 +1,10 @@
 //! The `abot_core._core` extension module: argument and error conversion around
-//! `abot-kinematics`, nothing else.
+//! `abot-kinematics` and `abot-codec`, nothing else.
 
 mod array;
+mod codec;
 mod error;
+mod fast;
 mod kinematics;
 mod rotation;
 
@@ -53,5 +55,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
     submodule(m, "rotation", rotation::register)?;
     submodule(m, "kinematics", kinematics::register)?;
+    submodule(m, "codec", codec::register)?;
+    submodule(m, "fast", fast::register)?;
     Ok(())
 }

@@ -26,7 +26,7 @@ fn run<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let x = Input::extract(arg, x)?;
     let lead = x.lead(&tail(src), &describe(src))?;
-    let values = x.values();
+    let values = x.values()?;
     let out = py
         .detach(|| convert(arg, &values, src, dst))
         .map_err(|e| to_py(e, &[(arg, &lead)]))?;
@@ -109,8 +109,9 @@ pub fn euler_to_rotvec<'py>(
     run(py, "e", e, euler(seq)?, Repr::Rotvec)
 }
 
-/// Euler angles (..., 3) in radians of rotation vectors (..., 3); `seq` as scipy. At exact
-/// gimbal lock the third angle is 0 (scipy's convention), without a warning.
+/// Euler angles (..., 3) in radians of rotation vectors (..., 3); `seq` as scipy. Exact to
+/// round-off up to gimbal lock; near it the split between first and third angle may differ
+/// from scipy's (which zeroes the third within 1e-7 rad), exactly at it the third angle is 0.
 #[pyfunction]
 pub fn rotvec_to_euler<'py>(
     py: Python<'py>,

@@ -1,0 +1,857 @@
+//! The FAST action tokenizer: orthonormal DCT-II along time, scaled and rounded coefficients,
+//! one character per coefficient, and a byte-level BPE over the resulting text.
+//!
+//! Token ids match the reference processor (physical-intelligence/fast) bit for bit, and the
+//! files it writes are the reference's transformers-4.x layout, so a tokenizer fitted by either
+//! side loads in the other. Unlike the reference, decoding never turns a broken token sequence
+//! into a silent all-zero action: [`FastTokenizer::decode`] names the chunk and the fault, and
+//! [`FastTokenizer::decode_relaxed`] says which chunks it had to repair.
+//!
+//! Chunks are flat row-major `(N, T, D)` slices (the dimension index varies fastest).
+
+use crate::error::{CodecError, Result};
+use rayon::prelude::*;
+use serde_json::{Map, Value};
+use std::collections::HashSet;
+use std::fmt;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use tokenizers::decoders::DecoderWrapper;
+use tokenizers::models::bpe::{BpeTrainer, BPE};
+use tokenizers::models::{ModelWrapper, TrainerWrapper};
+use tokenizers::pre_tokenizers::byte_level::ByteLevel;
+use tokenizers::pre_tokenizers::PreTokenizerWrapper;
+use tokenizers::Tokenizer;
+
+/// `processor_class` of the reference processor, written to `processor_config.json`.
+pub const PROCESSOR_CLASS: &str = "UniversalActionProcessor";
+/// The reference's default `scale`.
+pub const DEFAULT_SCALE: f64 = 10.0;
+/// The reference's default `vocab_size`.
+pub const DEFAULT_VOCAB_SIZE: usize = 1024;
+/// Largest `vocab_size` accepted by [`FastTokenizer::fit`]: the code points `0..=vocab_size`
+/// must all be Unicode scalars, and the surrogates start at U+D800.
+pub const MAX_VOCAB_SIZE: usize = 0xD7FF;
+
+/// The reference trains with a "large" limit; the value only has to exceed any real token.
+const MAX_TOKEN_LENGTH: usize = 10_000;
+/// Below this many chunks a batch stays on the caller's thread: one chunk costs tens of µs, so
+/// spreading a handful over the pool costs more than it saves.
+const PAR_MIN_CHUNKS: usize = 32;
+
+static POOL_USED: AtomicBool = AtomicBool::new(false);
+
+/// Call in a forked child (torch DataLoader workers). If this process had started rayon's pool,
+/// through this module or through the `tokenizers` crate, its threads do not exist in the child
+/// and waiting on them would hang, so batch work stays on the calling thread from then on.
+pub fn after_fork_in_child() {
+    if POOL_USED.load(Ordering::SeqCst) || tokenizers::parallelism::has_parallelism_been_used() {
+        abot_kinematics::parallel::set_parallelism(false);
+        tokenizers::parallelism::set_parallelism(false);
+    }
+}
+
+/// `abot_kinematics::parallel` holds the process-wide switch (and `RAYON_NUM_THREADS` sizes the
+/// pool); the `tokenizers` crate has its own switch, which BPE training follows, so it is kept
+/// in step here. `TOKENIZERS_PARALLELISM=false` is still honoured.
+fn sync_tokenizers_parallelism() {
+    let env_allows = std::env::var(tokenizers::parallelism::ENV_VARIABLE).map_or(true, |v| {
+        !matches!(
+            v.to_ascii_lowercase().as_str(),
+            "" | "off" | "false" | "f" | "no" | "n" | "0"
+        )
+    });
+    tokenizers::parallelism::set_parallelism(
+        env_allows && abot_kinematics::parallel::parallelism(),
+    );
+}
+
+/// `f(i)` for every chunk index, in order; in parallel for large batches.
+fn map_chunks<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    if n >= PAR_MIN_CHUNKS && abot_kinematics::parallel::parallelism() {
+        POOL_USED.store(true, Ordering::SeqCst);
+        (0..n).into_par_iter().map(&f).collect()
+    } else {
+        (0..n).map(f).collect()
+    }
+}
+
+/// The first error in chunk order, whatever the thread schedule, so messages are deterministic.
+fn first_error<T>(results: Vec<Result<T>>) -> Result<Vec<T>> {
+    results.into_iter().collect()
+}
+
+/// The orthonormal DCT-II of length `n` as a matrix, `m[k·n + i] = s_k cos(π k (2i + 1) / 2n)`.
+///
+/// A plain f64 matrix product reproduces scipy's rounded coefficients (facts.md § 3); at T ≤ a
+/// few hundred it is also faster than an FFT for the chunk sizes in use.
+struct Dct {
+    n: usize,
+    m: Vec<f64>,
+}
+
+impl Dct {
+    fn new(n: usize) -> Self {
+        let mut m = vec![0.0; n * n];
+        let s0 = (1.0 / n as f64).sqrt();
+        let sk = (2.0 / n as f64).sqrt();
+        let period = 4 * n;
+        for k in 0..n {
+            let s = if k == 0 { s0 } else { sk };
+            for i in 0..n {
+                // Reducing the integer angle first keeps every cosine argument in [0, 2π).
+                let a = (k * (2 * i + 1)) % period;
+                m[k * n + i] = s * (std::f64::consts::PI * a as f64 / (2 * n) as f64).cos();
+            }
+        }
+        Self { n, m }
+    }
+
+    /// `out (T, D) = DCT-II of x (T, D)` along T.
+    fn forward(&self, x: &[f64], d: usize, out: &mut [f64]) {
+        out.fill(0.0);
+        for k in 0..self.n {
+            let row = &mut out[k * d..(k + 1) * d];
+            for i in 0..self.n {
+                let c = self.m[k * self.n + i];
+                for (o, &v) in row.iter_mut().zip(&x[i * d..(i + 1) * d]) {
+                    *o += c * v;
+                }
+            }
+        }
+    }
+
+    /// `out (T, D) = DCT-III (the inverse) of c (T, D)` along T.
+    fn inverse(&self, c: &[f64], d: usize, out: &mut [f64]) {
+        out.fill(0.0);
+        for i in 0..self.n {
+            let row = &mut out[i * d..(i + 1) * d];
+            for k in 0..self.n {
+                let w = self.m[k * self.n + i];
+                for (o, &v) in row.iter_mut().zip(&c[k * d..(k + 1) * d]) {
+                    *o += w * v;
+                }
+            }
+        }
+    }
+}
+
+/// GPT-2's byte ↔ character table, which the ByteLevel pre-tokenizer and decoder use: printable
+/// bytes stand for themselves, the others are shifted to U+0100 and up.
+fn byte_level_chars() -> [char; 256] {
+    let mut table = ['\0'; 256];
+    let mut shifted = 0u32;
+    for b in 0..=255u8 {
+        let keeps = matches!(b, b'!'..=b'~' | 0xA1..=0xAC | 0xAE..=0xFF);
+        let cp = if keeps {
+            u32::from(b)
+        } else {
+            shifted += 1;
+            255 + shifted
+        };
+        // Every value is below U+0144, far from the surrogates.
+        table[usize::from(b)] = char::from_u32(cp).unwrap_or('\0');
+    }
+    table
+}
+
+/// What the ByteLevel decoder makes of each vocabulary entry: a token whose characters are all
+/// byte-level characters becomes those bytes, any other token its own UTF-8 (as the decoder in
+/// `tokenizers` does). Indexed by id; `None` for ids the vocabulary lacks.
+fn piece_table(bpe: &Tokenizer) -> Vec<Option<Box<[u8]>>> {
+    let chars = byte_level_chars();
+    let mut byte_of = std::collections::HashMap::with_capacity(256);
+    for (b, c) in chars.iter().enumerate() {
+        byte_of.insert(*c, b as u8);
+    }
+    let vocab = bpe.get_vocab(true);
+    let len = vocab.values().max().map_or(0, |&m| m as usize + 1);
+    let mut table = vec![None; len];
+    for (token, id) in vocab {
+        let mapped: Option<Vec<u8>> = token.chars().map(|c| byte_of.get(&c).copied()).collect();
+        table[id as usize] = Some(
+            mapped
+                .unwrap_or_else(|| token.into_bytes())
+                .into_boxed_slice(),
+        );
+    }
+    table
+}
+
+/// The untrained tokenizer of the reference (`ByteLevelBPETokenizer()` in `tokenizers`).
+fn byte_level_bpe() -> Tokenizer {
+    let mut tok = Tokenizer::new(BPE::default());
+    tok.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
+    tok.with_decoder(Some(ByteLevel::default()));
+    // ByteLevelBPETokenizer's post-processor keeps offsets untrimmed; ids do not depend on it,
+    // but tokenizer.json then matches the reference's byte for byte.
+    tok.with_post_processor(Some(ByteLevel::default().trim_offsets(false)));
+    tok
+}
+
+/// T·D, once T and D are known to be usable.
+fn chunk_width(arg: &'static str, t: usize, d: usize) -> Result<usize> {
+    if t == 0 || d == 0 {
+        return Err(CodecError::Shape {
+            arg,
+            message: format!(
+                "time_horizon and action_dim must be at least 1, got T = {t}, D = {d}"
+            ),
+        });
+    }
+    t.checked_mul(d).ok_or_else(|| CodecError::Shape {
+        arg,
+        message: format!("T·D = {t}·{d} overflows"),
+    })
+}
+
+/// The number of chunks in `len` values of chunks (T, D).
+fn check_dims(arg: &'static str, len: usize, t: usize, d: usize) -> Result<usize> {
+    let width = chunk_width(arg, t, d)?;
+    if len % width != 0 {
+        return Err(CodecError::Shape {
+            arg,
+            message: format!("{len} values do not split into chunks of T·D = {t}·{d}"),
+        });
+    }
+    Ok(len / width)
+}
+
+/// Why one chunk's tokens do not decode (strict mode); the text is the error message.
+#[derive(Debug, Clone, PartialEq)]
+struct Fault(String);
+
+/// A FAST tokenizer: scale, coefficient offset and a trained byte-level BPE.
+#[derive(Clone)]
+pub struct FastTokenizer {
+    scale: f64,
+    vocab_size: usize,
+    min_token: i64,
+    time_horizon: Option<usize>,
+    action_dim: Option<usize>,
+    bpe: Tokenizer,
+    pieces: Vec<Option<Box<[u8]>>>,
+}
+
+impl fmt::Debug for FastTokenizer {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("FastTokenizer")
+            .field("scale", &self.scale)
+            .field("vocab_size", &self.vocab_size)
+            .field("min_token", &self.min_token)
+            .field("time_horizon", &self.time_horizon)
+            .field("action_dim", &self.action_dim)
+            .field("bpe_vocab", &self.pieces.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl FastTokenizer {
+    /// Fits a tokenizer to `chunks` (N, T, D): `min_token` is the smallest rounded scaled
+    /// coefficient, and the BPE is trained on every chunk's text exactly as the reference does.
+    ///
+    /// Errors: no chunks, T or D zero, a non-finite value (naming the chunk and element), a
+    /// `scale` that is not positive and finite, `vocab_size` outside `1..=MAX_VOCAB_SIZE`, and a
+    /// coefficient range `max − min` larger than `vocab_size`.
+    pub fn fit(
+        chunks: &[f64],
+        time_horizon: usize,
+        action_dim: usize,
+        scale: f64,
+        vocab_size: usize,
+    ) -> Result<Self> {
+        check_scale(scale)?;
+        if vocab_size == 0 || vocab_size > MAX_VOCAB_SIZE {
+            return Err(CodecError::Value {
+                arg: "vocab_size",
+                message: format!("must be in 1..={MAX_VOCAB_SIZE}, got {vocab_size}"),
+            });
+        }
+        let (t, d) = (time_horizon, action_dim);
+        let n = check_dims("chunks", chunks.len(), t, d)?;
+        if n == 0 {
+            return Err(CodecError::Shape {
+                arg: "chunks",
+                message: "fit needs at least one chunk, got none".into(),
+            });
+        }
+        let dct = Dct::new(t);
+        let coeffs = first_error(map_chunks(n, |i| {
+            quantised(&dct, &chunks[i * t * d..(i + 1) * t * d], i, d, scale)
+        }))?;
+        let (lo, hi) = coeffs
+            .iter()
+            .flatten()
+            .fold((i64::MAX, i64::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let range = hi - lo;
+        if range > vocab_size as i64 {
+            return Err(CodecError::Value {
+                arg: "vocab_size",
+                message: format!(
+                    "the rounded coefficients span {lo}..={hi}, a range of {range}, more than \
+                     vocab_size = {vocab_size}; lower scale or raise vocab_size"
+                ),
+            });
+        }
+        // range ≤ vocab_size ≤ MAX_VOCAB_SIZE keeps every code point below the surrogates.
+        let texts = first_error(map_chunks(n, |i| {
+            text(&coeffs[i], lo).map_err(|(j, v)| bad_code_point(i, j, d, v))
+        }))?;
+        let alphabet: HashSet<char> = (0..=range as u32).filter_map(char::from_u32).collect();
+        let trainer = BpeTrainer::builder()
+            .vocab_size(vocab_size)
+            .min_frequency(2)
+            .show_progress(false)
+            .special_tokens(vec![])
+            .initial_alphabet(alphabet)
+            .max_token_length(Some(MAX_TOKEN_LENGTH))
+            .build();
+        let mut trainer = TrainerWrapper::BpeTrainer(trainer);
+        let mut bpe = byte_level_bpe();
+        sync_tokenizers_parallelism();
+        bpe.train(&mut trainer, texts.iter())
+            .map_err(|e| CodecError::Value {
+                arg: "chunks",
+                message: format!("BPE training failed: {e}"),
+            })?;
+        let pieces = piece_table(&bpe);
+        Ok(Self {
+            scale,
+            vocab_size,
+            min_token: lo,
+            time_horizon: Some(t),
+            action_dim: Some(d),
+            bpe,
+            pieces,
+        })
+    }
+
+    /// Token ids of every chunk of `chunks` (N, T, D), in the reference's order. Coefficients
+    /// below the fitted range clamp to its lowest character (as the reference does).
+    ///
+    /// Errors: T or D zero, a non-finite value, and a coefficient so far above the fitted range
+    /// that the vocabulary cannot spell it. The reference drops such bytes silently and returns
+    /// ids that no longer decode; here the chunk and the coefficient are named instead.
+    pub fn encode(
+        &self,
+        chunks: &[f64],
+        time_horizon: usize,
+        action_dim: usize,
+    ) -> Result<Vec<Vec<u32>>> {
+        let (t, d) = (time_horizon, action_dim);
+        let n = check_dims("chunks", chunks.len(), t, d)?;
+        let dct = Dct::new(t);
+        first_error(map_chunks(n, |i| {
+            let coeffs = quantised(&dct, &chunks[i * t * d..(i + 1) * t * d], i, d, self.scale)?;
+            let text =
+                text(&coeffs, self.min_token).map_err(|(j, v)| bad_code_point(i, j, d, v))?;
+            let enc = self
+                .bpe
+                .encode_fast(text.as_str(), true)
+                .map_err(|e| CodecError::Value {
+                    arg: "chunks",
+                    message: format!("chunk {i}: BPE encoding failed: {e}"),
+                })?;
+            let ids = enc.get_ids().to_vec();
+            let spelled: usize = ids
+                .iter()
+                .map(|&id| self.piece(i64::from(id)).map_or(0, <[u8]>::len))
+                .sum();
+            if spelled != text.len() {
+                return Err(self.unspellable(i, d, &coeffs));
+            }
+            Ok(ids)
+        }))
+    }
+
+    /// Actions (N, T, D) from the token ids of N chunks. Every chunk must decode to exactly
+    /// T·D coefficients; ids outside the vocabulary (or negative) and byte sequences that are
+    /// not UTF-8 are errors too, naming the chunk and the fault.
+    pub fn decode(
+        &self,
+        tokens: &[impl AsRef<[i64]> + Sync],
+        time_horizon: usize,
+        action_dim: usize,
+    ) -> Result<Vec<f64>> {
+        let (t, d) = (time_horizon, action_dim);
+        chunk_width("time_horizon", t, d)?;
+        let dct = Dct::new(t);
+        let parts = map_chunks(tokens.len(), |i| {
+            let mut out = vec![0.0; t * d];
+            self.decode_one(tokens[i].as_ref(), &dct, d, &mut out)
+                .map(|()| out)
+                .map_err(|Fault(message)| CodecError::Decode { chunk: i, message })
+        });
+        Ok(first_error(parts)?.concat())
+    }
+
+    /// Like [`decode`](Self::decode) but repairs what it can instead of failing: unknown and
+    /// negative ids and invalid UTF-8 bytes are skipped, and the coefficients are zero-padded or
+    /// truncated to T·D. Returns the actions (N, T, D) and per chunk whether it decoded cleanly
+    /// (`true` exactly where `decode` would succeed, with the same values).
+    pub fn decode_relaxed(
+        &self,
+        tokens: &[impl AsRef<[i64]> + Sync],
+        time_horizon: usize,
+        action_dim: usize,
+    ) -> Result<(Vec<f64>, Vec<bool>)> {
+        let (t, d) = (time_horizon, action_dim);
+        chunk_width("time_horizon", t, d)?;
+        let dct = Dct::new(t);
+        let parts = map_chunks(tokens.len(), |i| {
+            let mut out = vec![0.0; t * d];
+            let ok = self.decode_lossy(tokens[i].as_ref(), &dct, d, &mut out);
+            (out, ok)
+        });
+        let mut actions = Vec::with_capacity(tokens.len() * t * d);
+        let mut valid = Vec::with_capacity(tokens.len());
+        for (out, ok) in parts {
+            actions.extend_from_slice(&out);
+            valid.push(ok);
+        }
+        Ok((actions, valid))
+    }
+
+    fn piece(&self, id: i64) -> Option<&[u8]> {
+        let idx = usize::try_from(id).ok()?;
+        self.pieces.get(idx)?.as_deref()
+    }
+
+    fn decode_one(&self, ids: &[i64], dct: &Dct, d: usize, out: &mut [f64]) -> Result<(), Fault> {
+        let mut bytes = Vec::with_capacity(ids.len() * 4);
+        let mut ends = Vec::with_capacity(ids.len());
+        for (j, &id) in ids.iter().enumerate() {
+            let piece = self.piece(id).ok_or_else(|| {
+                Fault(if id < 0 {
+                    format!("id {id} at position {j} is negative")
+                } else {
+                    format!(
+                        "id {id} at position {j} is outside the vocabulary (0..{})",
+                        self.pieces.len()
+                    )
+                })
+            })?;
+            bytes.extend_from_slice(piece);
+            ends.push(bytes.len());
+        }
+        let text = std::str::from_utf8(&bytes).map_err(|e| {
+            let at = e.valid_up_to();
+            let j = ends.partition_point(|&end| end <= at);
+            Fault(format!(
+                "the bytes of the tokens from position {j} on are not valid UTF-8 (byte {at} of \
+                 {}); a token was lost, reordered or corrupted",
+                bytes.len()
+            ))
+        })?;
+        let found = text.chars().count();
+        if found != out.len() {
+            return Err(Fault(format!(
+                "decodes to {found} coefficients, expected T·D = {}·{d} = {}",
+                out.len() / d,
+                out.len()
+            )));
+        }
+        self.reconstruct(text.chars(), dct, d, out);
+        Ok(())
+    }
+
+    fn decode_lossy(&self, ids: &[i64], dct: &Dct, d: usize, out: &mut [f64]) -> bool {
+        let mut clean = true;
+        let mut bytes = Vec::with_capacity(ids.len() * 4);
+        for &id in ids {
+            match self.piece(id) {
+                Some(p) => bytes.extend_from_slice(p),
+                None => clean = false,
+            }
+        }
+        let mut chars = Vec::with_capacity(out.len());
+        for chunk in bytes.utf8_chunks() {
+            chars.extend(chunk.valid().chars());
+            clean &= chunk.invalid().is_empty();
+        }
+        clean &= chars.len() == out.len();
+        chars.truncate(out.len());
+        self.reconstruct(chars.into_iter(), dct, d, out);
+        clean
+    }
+
+    /// Coefficient characters (missing ones are zero) → actions, as the reference: add
+    /// `min_token`, divide by `scale`, inverse DCT.
+    fn reconstruct(&self, chars: impl Iterator<Item = char>, dct: &Dct, d: usize, out: &mut [f64]) {
+        let mut coeffs = vec![0.0; out.len()];
+        for (c, ch) in coeffs.iter_mut().zip(chars) {
+            *c = (i64::from(u32::from(ch)) + self.min_token) as f64 / self.scale;
+        }
+        dct.inverse(&coeffs, d, out);
+    }
+
+    fn unspellable(&self, chunk: usize, d: usize, coeffs: &[i64]) -> CodecError {
+        let top = self.vocab_size as i64;
+        let detail = coeffs
+            .iter()
+            .position(|&v| v - self.min_token > top)
+            .map_or_else(String::new, |j| {
+                format!(
+                    " (the first beyond min_token + vocab_size = {} is element ({}, {}) = {})",
+                    self.min_token + top,
+                    j / d,
+                    j % d,
+                    coeffs[j]
+                )
+            });
+        CodecError::Value {
+            arg: "chunks",
+            message: format!(
+                "chunk {chunk}: the vocabulary cannot spell some rounded coefficients (their \
+                 bytes never occurred at fit){detail}; clip or renormalise the actions, or refit"
+            ),
+        }
+    }
+
+    /// Writes the reference's transformers-4.x layout into `dir` (created if missing):
+    /// processor_config.json, tokenizer.json, tokenizer_config.json, special_tokens_map.json.
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let file_err = |p: &Path, e: &dyn fmt::Display| CodecError::File {
+            path: p.display().to_string(),
+            message: e.to_string(),
+        };
+        std::fs::create_dir_all(dir).map_err(|e| file_err(dir, &e))?;
+        let mut config = Map::new();
+        let opt = |v: Option<usize>| v.map_or(Value::Null, Value::from);
+        config.insert("action_dim".into(), opt(self.action_dim));
+        config.insert("min_token".into(), self.min_token.into());
+        config.insert("processor_class".into(), PROCESSOR_CLASS.into());
+        config.insert("scale".into(), self.scale.into());
+        config.insert("time_horizon".into(), opt(self.time_horizon));
+        config.insert("vocab_size".into(), self.vocab_size.into());
+        let config =
+            serde_json::to_string_pretty(&Value::Object(config)).map_err(|e| file_err(dir, &e))?;
+        let write = |name: &str, text: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, text).map_err(|e| file_err(&p, &e))
+        };
+        write("processor_config.json", &(config + "\n"))?;
+        let tok_path = dir.join("tokenizer.json");
+        self.bpe
+            .save(&tok_path, true)
+            .map_err(|e| file_err(&tok_path, &e))?;
+        // What transformers 4.x writes for a PreTrainedTokenizerFast without special tokens.
+        // model_max_length is its "unlimited" 1e30, an integer too large for serde_json.
+        let tok_config = format!(
+            "{{\n  \"added_tokens_decoder\": {{}},\n  \"clean_up_tokenization_spaces\": false,\n  \
+             \"extra_special_tokens\": {{}},\n  \
+             \"model_max_length\": 1000000000000000019884624838656,\n  \
+             \"processor_class\": \"{PROCESSOR_CLASS}\",\n  \
+             \"tokenizer_class\": \"PreTrainedTokenizerFast\"\n}}\n"
+        );
+        write("tokenizer_config.json", &tok_config)?;
+        write("special_tokens_map.json", "{}\n")
+    }
+
+    /// Reads a tokenizer saved by [`save`](Self::save) or by the reference processor. The
+    /// tokenizer may also sit in `bpe_tokenizer/` (the transformers ≥ 5 layout).
+    /// tokenizer_config.json and special_tokens_map.json are optional, but must be JSON objects
+    /// when present.
+    ///
+    /// Errors name the file: missing, unreadable, not JSON, a missing or invalid field, or a
+    /// tokenizer that is not a byte-level BPE.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let config_path = dir.join("processor_config.json");
+        let config = read_object(&config_path)?;
+        let field_err = |message: String| CodecError::File {
+            path: config_path.display().to_string(),
+            message,
+        };
+        let scale = config
+            .get("scale")
+            .and_then(Value::as_f64)
+            .ok_or_else(|| field_err("missing or non-numeric \"scale\"".into()))?;
+        check_scale(scale).map_err(|e| field_err(e.to_string()))?;
+        let vocab_size = config
+            .get("vocab_size")
+            .and_then(as_integer)
+            .and_then(|v| usize::try_from(v).ok())
+            .filter(|&v| v > 0)
+            .ok_or_else(|| {
+                field_err("missing or invalid \"vocab_size\" (a positive integer)".into())
+            })?;
+        let min_token = config
+            .get("min_token")
+            .and_then(as_integer)
+            .ok_or_else(|| field_err("missing or invalid \"min_token\" (an integer)".into()))?;
+        let dim = |key: &str| -> Result<Option<usize>> {
+            match config.get(key) {
+                None | Some(Value::Null) => Ok(None),
+                Some(v) => as_integer(v)
+                    .and_then(|v| usize::try_from(v).ok())
+                    .filter(|&v| v > 0)
+                    .map(Some)
+                    .ok_or_else(|| {
+                        field_err(format!(
+                            "\"{key}\" must be a positive integer or null, got {v}"
+                        ))
+                    }),
+            }
+        };
+        let (time_horizon, action_dim) = (dim("time_horizon")?, dim("action_dim")?);
+
+        let mut tok_dir = dir.to_path_buf();
+        if !dir.join("tokenizer.json").exists() && dir.join("bpe_tokenizer/tokenizer.json").exists()
+        {
+            tok_dir = dir.join("bpe_tokenizer");
+        }
+        let tok_path = tok_dir.join("tokenizer.json");
+        let bytes = std::fs::read(&tok_path).map_err(|e| CodecError::File {
+            path: tok_path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let bpe = Tokenizer::from_bytes(&bytes).map_err(|e| CodecError::File {
+            path: tok_path.display().to_string(),
+            message: format!("not a valid tokenizers file: {e}"),
+        })?;
+        check_byte_level(&bpe).map_err(|message| CodecError::File {
+            path: tok_path.display().to_string(),
+            message,
+        })?;
+        for name in ["tokenizer_config.json", "special_tokens_map.json"] {
+            let p = tok_dir.join(name);
+            if p.exists() {
+                read_object(&p)?;
+            }
+        }
+        let pieces = piece_table(&bpe);
+        Ok(Self {
+            scale,
+            vocab_size,
+            min_token,
+            time_horizon,
+            action_dim,
+            bpe,
+            pieces,
+        })
+    }
+
+    /// tokenizer.json as the reference writes it (pretty-printed).
+    pub fn tokenizer_json(&self) -> Result<String> {
+        self.bpe.to_string(true).map_err(|e| CodecError::Value {
+            arg: "tokenizer",
+            message: format!("cannot serialise: {e}"),
+        })
+    }
+
+    /// The factor applied to the DCT coefficients before rounding.
+    #[must_use]
+    pub fn scale(&self) -> f64 {
+        self.scale
+    }
+
+    /// The `vocab_size` asked for at fit (the BPE may hold one more entry, see facts.md § 3).
+    #[must_use]
+    pub fn vocab_size(&self) -> usize {
+        self.vocab_size
+    }
+
+    /// The smallest rounded scaled coefficient seen at fit; character 0 stands for it.
+    #[must_use]
+    pub fn min_token(&self) -> i64 {
+        self.min_token
+    }
+
+    /// T of the chunks seen at fit (`None` for a reference file that did not record it).
+    #[must_use]
+    pub fn time_horizon(&self) -> Option<usize> {
+        self.time_horizon
+    }
+
+    /// D of the chunks seen at fit (`None` for a reference file that did not record it).
+    #[must_use]
+    pub fn action_dim(&self) -> Option<usize> {
+        self.action_dim
+    }
+
+    /// Number of ids the BPE knows (valid ids are `0..bpe_vocab_size`).
+    #[must_use]
+    pub fn bpe_vocab_size(&self) -> usize {
+        self.pieces.len()
+    }
+}
+
+fn check_scale(scale: f64) -> Result<()> {
+    if scale.is_finite() && scale > 0.0 {
+        Ok(())
+    } else {
+        Err(CodecError::Value {
+            arg: "scale",
+            message: format!("must be positive and finite, got {scale}"),
+        })
+    }
+}
+
+fn as_integer(v: &Value) -> Option<i64> {
+    v.as_i64().or_else(|| {
+        v.as_f64()
+            .filter(|f| f.fract() == 0.0 && f.abs() < 9.0e15)
+            .map(|f| f as i64)
+    })
+}
+
+fn read_object(path: &Path) -> Result<Map<String, Value>> {
+    let err = |message: String| CodecError::File {
+        path: path.display().to_string(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    match serde_json::from_str(&text) {
+        Ok(Value::Object(map)) => Ok(map),
+        Ok(_) => Err(err("expected a JSON object".into())),
+        Err(e) => Err(err(format!("not valid JSON: {e}"))),
+    }
+}
+
+fn check_byte_level(bpe: &Tokenizer) -> std::result::Result<(), String> {
+    if !matches!(bpe.get_model(), ModelWrapper::BPE(_)) {
+        return Err("expected a BPE model, as FAST uses".into());
+    }
+    if !matches!(
+        bpe.get_pre_tokenizer(),
+        Some(PreTokenizerWrapper::ByteLevel(_))
+    ) {
+        return Err("expected a ByteLevel pre-tokenizer, as FAST uses".into());
+    }
+    if !matches!(bpe.get_decoder(), Some(DecoderWrapper::ByteLevel(_))) {
+        return Err("expected a ByteLevel decoder, as FAST uses".into());
+    }
+    Ok(())
+}
+
+/// Rounded scaled DCT coefficients (T·D) of one chunk, checking every value first.
+fn quantised(dct: &Dct, x: &[f64], chunk: usize, d: usize, scale: f64) -> Result<Vec<i64>> {
+    if let Some(j) = x.iter().position(|v| !v.is_finite()) {
+        return Err(CodecError::Value {
+            arg: "chunks",
+            message: format!(
+                "chunk {chunk}, element ({}, {}) is {}; every value must be finite",
+                j / d,
+                j % d,
+                x[j]
+            ),
+        });
+    }
+    let mut c = vec![0.0; x.len()];
+    dct.forward(x, d, &mut c);
+    c.iter()
+        .enumerate()
+        .map(|(j, &v)| {
+            let r = (v * scale).round_ties_even();
+            // ±2^53: exact in f64 and in i64, and far beyond any code point.
+            if r.abs() <= 9_007_199_254_740_992.0 {
+                Ok(r as i64)
+            } else {
+                Err(CodecError::Value {
+                    arg: "chunks",
+                    message: format!(
+                        "chunk {chunk}: DCT coefficient ({}, {}) times scale is {r}, too large to \
+                         tokenize; are the actions normalised?",
+                        j / d,
+                        j % d
+                    ),
+                })
+            }
+        })
+        .collect()
+}
+
+/// The reference's text of one chunk: `max(v − min_token, 0)` as code points. On failure the
+/// flat index and value of the first coefficient that is no Unicode scalar.
+fn text(coeffs: &[i64], min_token: i64) -> std::result::Result<String, (usize, i64)> {
+    let mut s = String::with_capacity(coeffs.len() * 2);
+    for (j, &v) in coeffs.iter().enumerate() {
+        let cp = v.saturating_sub(min_token).max(0);
+        let ch = u32::try_from(cp)
+            .ok()
+            .and_then(char::from_u32)
+            .ok_or((j, v))?;
+        s.push(ch);
+    }
+    Ok(s)
+}
+
+fn bad_code_point(chunk: usize, j: usize, d: usize, v: i64) -> CodecError {
+    CodecError::Value {
+        arg: "chunks",
+        message: format!(
+            "chunk {chunk}: rounded coefficient ({}, {}) = {v} lies far outside the fitted range \
+             (its character would not be a Unicode scalar); clip or renormalise the actions",
+            j / d,
+            j % d
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn byte_table_is_gpt2s() {
+        let t = byte_level_chars();
+        assert_eq!(t[usize::from(b'A')], 'A');
+        assert_eq!(t[0], '\u{100}');
+        assert_eq!(t[usize::from(b' ')], '\u{120}');
+        assert_eq!(t[0xAD], '\u{143}');
+        let distinct: HashSet<char> = t.iter().copied().collect();
+        assert_eq!(distinct.len(), 256);
+    }
+
+    fn lcg(state: &mut u64) -> u64 {
+        *state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        *state >> 33
+    }
+
+    /// The id → bytes table is what `tokenizers`' own ByteLevel decode does, lossy UTF-8
+    /// included, for single ids and for random sequences.
+    #[test]
+    fn piece_table_matches_the_crate_decoder() {
+        let (t, d, n) = (8, 2, 200);
+        let mut state = 7;
+        let x: Vec<f64> = (0..n * t * d)
+            .map(|_| (lcg(&mut state) % 2001) as f64 / 1000.0 - 1.0)
+            .collect();
+        let tok = FastTokenizer::fit(&x, t, d, 30.0, 400).unwrap();
+        let lossy = |ids: &[u32]| {
+            let bytes: Vec<u8> = ids
+                .iter()
+                .flat_map(|&id| tok.piece(i64::from(id)).unwrap().to_vec())
+                .collect();
+            String::from_utf8_lossy(&bytes).into_owned()
+        };
+        let size = tok.bpe_vocab_size() as u32;
+        for id in 0..size {
+            assert_eq!(
+                lossy(&[id]),
+                tok.bpe.decode(&[id], false).unwrap(),
+                "id {id}"
+            );
+        }
+        for _ in 0..500 {
+            let len = (lcg(&mut state) % 12) as usize;
+            let ids: Vec<u32> = (0..len).map(|_| lcg(&mut state) as u32 % size).collect();
+            assert_eq!(lossy(&ids), tok.bpe.decode(&ids, false).unwrap(), "{ids:?}");
+        }
+    }
+
+    #[test]
+    fn dct_round_trips() {
+        let dct = Dct::new(7);
+        let x: Vec<f64> = (0..21).map(|i| (f64::from(i) * 0.37).sin()).collect();
+        let mut c = vec![0.0; 21];
+        let mut y = vec![0.0; 21];
+        dct.forward(&x, 3, &mut c);
+        dct.inverse(&c, 3, &mut y);
+        for (a, b) in x.iter().zip(&y) {
+            assert!((a - b).abs() < 1e-14);
+        }
+    }
+}

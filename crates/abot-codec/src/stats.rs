@@ -1,0 +1,594 @@
+//! Normalisation statistics that pool exactly across episodes, workers and datasets.
+//!
+//! Count, mean, std (population, as lerobot), min and max merge exactly (Chan et al.'s pairwise
+//! update). Quantiles come from a bounded-memory, mergeable histogram per dimension: 2¹⁶ bins
+//! whose width is the smallest power of two that spans the data, anchored at multiples of the
+//! width so that two histograms always re-bin onto a common grid without loss. A quantile is then
+//! off by at most one bin width, ≤ 2·range/(2¹⁶ − 2) ≈ 3.1e-5 of the range — unlike lerobot's
+//! count-weighted average of per-episode quantiles, which can be off by the whole range.
+
+use crate::error::{CodecError, Result};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Bins per histogram.
+const BINS: usize = 1 << 16;
+
+/// One dimension's histogram: bin `j` counts values in `[(base + j)·width, (base + j + 1)·width)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Sketch {
+    width: f64,
+    base: f64,
+    /// Sparse `(bin, count)` when serialised; dense while accumulating.
+    #[serde(with = "sparse")]
+    counts: Vec<u64>,
+}
+
+mod sparse {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(counts: &[u64], s: S) -> Result<S::Ok, S::Error> {
+        let pairs: Vec<(usize, u64)> = counts
+            .iter()
+            .copied()
+            .enumerate()
+            .filter(|&(_, c)| c > 0)
+            .collect();
+        (counts.len(), pairs).serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u64>, D::Error> {
+        let (len, pairs): (usize, Vec<(usize, u64)>) = Deserialize::deserialize(d)?;
+        if len != super::BINS {
+            return Err(serde::de::Error::custom(format!(
+                "expected {} bins, got {len}",
+                super::BINS
+            )));
+        }
+        let mut counts = vec![0; len];
+        for (i, c) in pairs {
+            *counts
+                .get_mut(i)
+                .ok_or_else(|| serde::de::Error::custom(format!("bin {i} out of range")))? = c;
+        }
+        Ok(counts)
+    }
+}
+
+/// The smallest power of two `w` with `[floor(lo/w)·w, (floor(hi/w) + 1)·w)` within `BINS` bins.
+fn width_for(lo: f64, hi: f64, at_least: f64) -> f64 {
+    // No finer than the spacing of floats at this magnitude: then `x / w` stays below 2⁵³,
+    // finite and exact.
+    let resolution = lo.abs().max(hi.abs()) * f64::EPSILON;
+    let mut w = at_least.max(f64::MIN_POSITIVE);
+    while w < resolution {
+        w *= 2.0;
+    }
+    if hi > lo {
+        let need = (hi - lo) / (BINS as f64 - 2.0);
+        while w < need {
+            w *= 2.0;
+        }
+    }
+    while (hi / w).floor() - (lo / w).floor() + 1.0 > BINS as f64 {
+        w *= 2.0;
+    }
+    w
+}
+
+impl Sketch {
+    fn new(lo: f64, hi: f64) -> Self {
+        let width = width_for(lo, hi, 0.0);
+        Self {
+            width,
+            base: (lo / width).floor(),
+            counts: vec![0; BINS],
+        }
+    }
+
+    fn covers(&self, lo: f64, hi: f64) -> bool {
+        (lo / self.width).floor() >= self.base
+            && (hi / self.width).floor() - self.base < BINS as f64
+    }
+
+    /// Re-bins onto a coarser (or equal) grid that also covers `[lo, hi]`. Exact: old bins nest
+    /// inside new ones because both widths are powers of two and bases are multiples of them.
+    fn widen(&mut self, lo: f64, hi: f64) {
+        let (old_lo, old_hi) = (
+            self.base * self.width,
+            (self.base + BINS as f64 - 1.0) * self.width,
+        );
+        let (lo, hi) = (lo.min(old_lo), hi.max(old_hi));
+        let width = width_for(lo, hi, self.width);
+        let base = (lo / width).floor();
+        let mut counts = vec![0; BINS];
+        for (j, &c) in self.counts.iter().enumerate().filter(|(_, &c)| c > 0) {
+            let start = (self.base + j as f64) * self.width;
+            counts[((start / width).floor() - base) as usize] += c;
+        }
+        *self = Self {
+            width,
+            base,
+            counts,
+        };
+    }
+
+    fn add(&mut self, values: &[f64], lo: f64, hi: f64) {
+        if !self.covers(lo, hi) {
+            self.widen(lo, hi);
+        }
+        for &v in values {
+            let j = ((v / self.width).floor() - self.base) as usize;
+            self.counts[j.min(BINS - 1)] += 1;
+        }
+    }
+
+    fn merge(&mut self, other: &Self) {
+        let other_lo = other.base * other.width;
+        let other_hi = (other.base + BINS as f64 - 1.0) * other.width;
+        if other.width > self.width || !self.covers(other_lo, other_hi) {
+            self.widen(other_lo, other_hi);
+        }
+        for (j, &c) in other.counts.iter().enumerate().filter(|(_, &c)| c > 0) {
+            let start = (other.base + j as f64) * other.width;
+            self.counts[((start / self.width).floor() - self.base) as usize] += c;
+        }
+    }
+
+    /// Estimate of the `k`-th smallest of `n` values (0-based): the bin holding it, spread
+    /// evenly inside the bin, clamped to the exact extremes.
+    fn order_stat(&self, k: u64, n: u64, min: f64, max: f64) -> f64 {
+        if k == 0 {
+            return min;
+        }
+        if k + 1 >= n {
+            return max;
+        }
+        let mut seen = 0;
+        for (j, &c) in self.counts.iter().enumerate() {
+            if seen + c > k {
+                let frac = ((k - seen) as f64 + 0.5) / c as f64;
+                let v = (self.base + j as f64 + frac) * self.width;
+                return v.clamp(min, max);
+            }
+            seen += c;
+        }
+        max
+    }
+}
+
+/// One dimension's running statistics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Dim {
+    count: u64,
+    mean: f64,
+    /// Sum of squared deviations from the mean.
+    m2: f64,
+    min: f64,
+    max: f64,
+    sketch: Option<Sketch>,
+}
+
+impl Dim {
+    const EMPTY: Self = Self {
+        count: 0,
+        mean: 0.0,
+        m2: 0.0,
+        min: f64::INFINITY,
+        max: f64::NEG_INFINITY,
+        sketch: None,
+    };
+
+    fn merge_moments(&mut self, n: u64, mean: f64, m2: f64, min: f64, max: f64) {
+        if n == 0 {
+            return;
+        }
+        let total = self.count + n;
+        let delta = mean - self.mean;
+        let (na, nb, nt) = (self.count as f64, n as f64, total as f64);
+        self.mean += delta * nb / nt;
+        self.m2 += m2 + delta * delta * na * nb / nt;
+        self.count = total;
+        self.min = self.min.min(min);
+        self.max = self.max.max(max);
+    }
+
+    fn update(&mut self, values: &[f64]) {
+        if values.is_empty() {
+            return;
+        }
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let m2 = values.iter().map(|v| (v - mean) * (v - mean)).sum();
+        let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        self.merge_moments(values.len() as u64, mean, m2, lo, hi);
+        self.sketch
+            .get_or_insert_with(|| Sketch::new(lo, hi))
+            .add(values, lo, hi);
+    }
+
+    fn merge(&mut self, other: &Self) {
+        self.merge_moments(other.count, other.mean, other.m2, other.min, other.max);
+        match (&mut self.sketch, &other.sketch) {
+            (Some(a), Some(b)) => a.merge(b),
+            (None, Some(b)) => self.sketch = Some(b.clone()),
+            _ => {}
+        }
+    }
+
+    /// numpy's default ("linear") quantile.
+    fn quantile(&self, q: f64) -> f64 {
+        let Some(sketch) = &self.sketch else {
+            return f64::NAN;
+        };
+        if self.count == 0 {
+            return f64::NAN;
+        }
+        let h = (self.count - 1) as f64 * q;
+        let k = h.floor();
+        let lo = sketch.order_stat(k as u64, self.count, self.min, self.max);
+        let frac = h - k;
+        if frac == 0.0 {
+            return lo;
+        }
+        let hi = sketch.order_stat(k as u64 + 1, self.count, self.min, self.max);
+        lo + frac * (hi - lo)
+    }
+}
+
+/// Per-dimension statistics of a stream of `dim`-vectors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NormStats {
+    levels: Vec<f64>,
+    dims: Vec<Dim>,
+    /// Loaded from a file without sketches: usable for normalisation, not for merging.
+    #[serde(skip)]
+    frozen: Option<Frozen>,
+}
+
+/// Statistics read back from lerobot-style keys (no sketch).
+#[derive(Debug, Clone, PartialEq)]
+struct Frozen {
+    quantiles: Vec<Vec<f64>>,
+}
+
+/// The lerobot key of a quantile level: 0.01 → `q01`, 0.5 → `q50`, 0.999 → `q99.9`.
+#[must_use]
+pub fn quantile_key(level: f64) -> String {
+    let pct = level * 100.0;
+    if (pct - pct.round()).abs() < 1e-9 {
+        format!("q{:02}", pct.round() as i64)
+    } else {
+        format!("q{}", (pct * 1e6).round() / 1e6)
+    }
+}
+
+impl NormStats {
+    /// Empty statistics over `dim` values per row, reporting the given quantile levels.
+    pub fn new(dim: usize, quantiles: &[f64]) -> Result<Self> {
+        if dim == 0 {
+            return Err(CodecError::Value {
+                arg: "dim",
+                message: "must be at least 1".into(),
+            });
+        }
+        if let Some(i) = quantiles.iter().position(|q| !(0.0..=1.0).contains(q)) {
+            return Err(CodecError::Value {
+                arg: "quantiles",
+                message: format!("quantiles[{i}] = {} is not in [0, 1]", quantiles[i]),
+            });
+        }
+        Ok(Self {
+            levels: quantiles.to_vec(),
+            dims: vec![Dim::EMPTY; dim],
+            frozen: None,
+        })
+    }
+
+    /// Values per row.
+    #[must_use]
+    pub fn dim(&self) -> usize {
+        self.dims.len()
+    }
+
+    /// The quantile levels reported.
+    #[must_use]
+    pub fn levels(&self) -> &[f64] {
+        &self.levels
+    }
+
+    fn mutable(&self, what: &str) -> Result<()> {
+        match self.frozen {
+            Some(_) => Err(CodecError::Value {
+                arg: "self",
+                message: format!("cannot {what}: these statistics were loaded without their quantile sketch (save with sketch=True to keep it)"),
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// Adds `n` rows of `x` (row-major, `n·dim`). `mask` is `dim` values (per dimension) or
+    /// `n·dim` (per value); `false` leaves a value out. NaN or inf is an error.
+    pub fn update(&mut self, x: &[f64], mask: Option<&[bool]>) -> Result<()> {
+        self.mutable("update")?;
+        let d = self.dim();
+        if !x.len().is_multiple_of(d) {
+            return Err(CodecError::Shape {
+                arg: "x",
+                message: format!("{} values do not split into rows of {d}", x.len()),
+            });
+        }
+        let n = x.len() / d;
+        if let Some(m) = mask {
+            if m.len() != d && m.len() != n * d {
+                return Err(CodecError::Shape {
+                    arg: "mask",
+                    message: format!("expected {d} or {} values, got {}", n * d, m.len()),
+                });
+            }
+        }
+        let included = |i: usize| mask.is_none_or(|m| if m.len() == d { m[i % d] } else { m[i] });
+        if let Some(at) = (0..x.len()).find(|&i| included(i) && !x[i].is_finite()) {
+            return Err(CodecError::Value {
+                arg: "x",
+                message: format!(
+                    "x[{}, {}] is {}; statistics need finite values",
+                    at / d,
+                    at % d,
+                    x[at]
+                ),
+            });
+        }
+        self.dims.par_iter_mut().enumerate().for_each(|(j, dim)| {
+            let col: Vec<f64> = (0..n)
+                .map(|r| r * d + j)
+                .filter(|&i| included(i))
+                .map(|i| x[i])
+                .collect();
+            dim.update(&col);
+        });
+        Ok(())
+    }
+
+    /// The statistics of both inputs pooled.
+    pub fn merge(&self, other: &Self) -> Result<Self> {
+        self.mutable("merge")?;
+        other.mutable("merge")?;
+        if self.dim() != other.dim() || self.levels != other.levels {
+            return Err(CodecError::Value {
+                arg: "other",
+                message: format!(
+                    "dim {} with quantiles {:?} cannot merge with dim {} with quantiles {:?}",
+                    other.dim(),
+                    other.levels,
+                    self.dim(),
+                    self.levels
+                ),
+            });
+        }
+        let mut out = self.clone();
+        out.dims
+            .par_iter_mut()
+            .zip(&other.dims)
+            .for_each(|(a, b)| a.merge(b));
+        Ok(out)
+    }
+
+    /// Values counted per dimension.
+    #[must_use]
+    pub fn count(&self) -> Vec<u64> {
+        self.dims.iter().map(|d| d.count).collect()
+    }
+
+    /// Mean per dimension (NaN where nothing was counted).
+    #[must_use]
+    pub fn mean(&self) -> Vec<f64> {
+        self.dims
+            .iter()
+            .map(|d| if d.count == 0 { f64::NAN } else { d.mean })
+            .collect()
+    }
+
+    /// Population standard deviation (ddof = 0) per dimension.
+    #[must_use]
+    pub fn std(&self) -> Vec<f64> {
+        self.dims
+            .iter()
+            .map(|d| {
+                if d.count == 0 {
+                    f64::NAN
+                } else {
+                    (d.m2 / d.count as f64).max(0.0).sqrt()
+                }
+            })
+            .collect()
+    }
+
+    /// Minimum per dimension.
+    #[must_use]
+    pub fn min(&self) -> Vec<f64> {
+        self.dims
+            .iter()
+            .map(|d| if d.count == 0 { f64::NAN } else { d.min })
+            .collect()
+    }
+
+    /// Maximum per dimension.
+    #[must_use]
+    pub fn max(&self) -> Vec<f64> {
+        self.dims
+            .iter()
+            .map(|d| if d.count == 0 { f64::NAN } else { d.max })
+            .collect()
+    }
+
+    /// Quantile at `levels()[k]` per dimension.
+    #[must_use]
+    pub fn quantile(&self, k: usize) -> Vec<f64> {
+        match &self.frozen {
+            Some(f) => f.quantiles[k].clone(),
+            None => self
+                .dims
+                .iter()
+                .map(|d| d.quantile(self.levels[k]))
+                .collect(),
+        }
+    }
+
+    /// The quantile for `level` if it is one of `levels()`.
+    #[must_use]
+    pub fn quantile_at(&self, level: f64) -> Option<Vec<f64>> {
+        self.levels
+            .iter()
+            .position(|&l| (l - level).abs() < 1e-12)
+            .map(|k| self.quantile(k))
+    }
+
+    /// lerobot's `stats.json` layout: `mean, std, min, max, count, q01, q99, ...` as lists per
+    /// dimension; with `sketch`, also the state needed to merge later (key `abot_sketch`).
+    pub fn to_json(&self, sketch: bool) -> Result<serde_json::Value> {
+        let mut map = serde_json::Map::new();
+        let list = |v: Vec<f64>| serde_json::Value::from(v);
+        map.insert("mean".into(), list(self.mean()));
+        map.insert("std".into(), list(self.std()));
+        map.insert("min".into(), list(self.min()));
+        map.insert("max".into(), list(self.max()));
+        map.insert("count".into(), serde_json::Value::from(self.count()));
+        for (k, &level) in self.levels.iter().enumerate() {
+            map.insert(quantile_key(level), list(self.quantile(k)));
+        }
+        if sketch {
+            self.mutable("save the sketch")?;
+            let state = serde_json::to_value(self).map_err(|e| CodecError::Value {
+                arg: "self",
+                message: e.to_string(),
+            })?;
+            map.insert("abot_sketch".into(), state);
+        }
+        Ok(serde_json::Value::Object(map))
+    }
+
+    /// Reads [`NormStats::to_json`]'s layout. Without `abot_sketch` the result normalises but
+    /// cannot be updated or merged. `quantiles` are the levels to read (`q01`, `q99`, ...).
+    pub fn from_json(v: &serde_json::Value, quantiles: &[f64], origin: &str) -> Result<Self> {
+        let bad = |message: String| CodecError::File {
+            path: origin.to_owned(),
+            message,
+        };
+        let obj = v
+            .as_object()
+            .ok_or_else(|| bad("expected a JSON object of per-dimension lists".into()))?;
+        if let Some(state) = obj.get("abot_sketch") {
+            let s: Self = serde_json::from_value(state.clone())
+                .map_err(|e| bad(format!("abot_sketch: {e}")))?;
+            if s.dims.is_empty() {
+                return Err(bad("abot_sketch: no dimensions".into()));
+            }
+            return Ok(s);
+        }
+        let floats = |key: &str| -> Result<Vec<f64>> {
+            let arr = obj
+                .get(key)
+                .and_then(|x| x.as_array())
+                .ok_or_else(|| bad(format!("missing list {key:?}")))?;
+            arr.iter()
+                .enumerate()
+                .map(|(i, x)| {
+                    x.as_f64()
+                        .ok_or_else(|| bad(format!("{key}[{i}] is not a number")))
+                })
+                .collect()
+        };
+        let (mean, std, min, max) = (
+            floats("mean")?,
+            floats("std")?,
+            floats("min")?,
+            floats("max")?,
+        );
+        let count = floats("count")?;
+        let d = mean.len();
+        for (key, len) in [("std", std.len()), ("min", min.len()), ("max", max.len())] {
+            if len != d {
+                return Err(bad(format!("{key} has {len} values but mean has {d}")));
+            }
+        }
+        if d == 0 {
+            return Err(bad("no dimensions".into()));
+        }
+        let quantile_lists = quantiles
+            .iter()
+            .map(|&l| floats(&quantile_key(l)))
+            .collect::<Result<Vec<_>>>()?;
+        if let Some((k, q)) = quantile_lists
+            .iter()
+            .enumerate()
+            .find(|(_, q)| q.len() != d)
+        {
+            return Err(bad(format!(
+                "{} has {} values but mean has {d}",
+                quantile_key(quantiles[k]),
+                q.len()
+            )));
+        }
+        // lerobot writes a single total count; ours is per dimension.
+        let count: Vec<u64> = (0..d)
+            .map(|j| *count.get(j).or(count.first()).unwrap_or(&0.0) as u64)
+            .collect();
+        let dims = (0..d)
+            .map(|j| Dim {
+                count: count[j],
+                mean: mean[j],
+                m2: std[j] * std[j] * count[j] as f64,
+                min: min[j],
+                max: max[j],
+                sketch: None,
+            })
+            .collect();
+        Ok(Self {
+            levels: quantiles.to_vec(),
+            dims,
+            frozen: Some(Frozen {
+                quantiles: quantile_lists,
+            }),
+        })
+    }
+}
+
+impl NormStats {
+    /// [`NormStats::to_json`] as text.
+    pub fn to_json_string(&self, sketch: bool) -> Result<String> {
+        serde_json::to_string_pretty(&self.to_json(sketch)?).map_err(|e| CodecError::Value {
+            arg: "self",
+            message: e.to_string(),
+        })
+    }
+
+    /// [`NormStats::from_json`] from text; `origin` names it in errors.
+    pub fn from_json_str(text: &str, quantiles: &[f64], origin: &str) -> Result<Self> {
+        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| CodecError::File {
+            path: origin.to_owned(),
+            message: format!("not valid JSON: {e}"),
+        })?;
+        Self::from_json(&v, quantiles, origin)
+    }
+
+    /// Writes [`NormStats::to_json`] to `path` (pretty-printed).
+    pub fn save(&self, path: &std::path::Path, sketch: bool) -> Result<()> {
+        let text = self.to_json_string(sketch)?;
+        std::fs::write(path, text).map_err(|e| CodecError::File {
+            path: path.display().to_string(),
+            message: format!("cannot write: {e}"),
+        })
+    }
+
+    /// Reads a file written by [`NormStats::save`] or lerobot's `stats.json` entry of a feature.
+    pub fn load(path: &std::path::Path, quantiles: &[f64]) -> Result<Self> {
+        let name = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| CodecError::File {
+            path: name.clone(),
+            message: format!("cannot read: {e}"),
+        })?;
+        Self::from_json_str(&text, quantiles, &name)
+    }
+}

@@ -1,0 +1,253 @@
+//! `abot_core.codec`: dual-arm padding, normalisation statistics, normalisation.
+
+use crate::array::{fmt_shape, join, output, Input};
+use crate::error::{codec_to_py, AbotError};
+use abot_codec::{
+    normalize as core_normalize, unnormalize as core_unnormalize, Arm, NormMode,
+    NormStats as CoreStats,
+};
+use numpy::{PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use std::path::PathBuf;
+
+fn mask_values(mask: Option<&Bound<'_, PyAny>>) -> PyResult<Option<(Vec<bool>, Vec<usize>)>> {
+    let Some(m) = mask else { return Ok(None) };
+    if m.is_none() {
+        return Ok(None);
+    }
+    let arr = m
+        .cast::<PyArrayDyn<bool>>()
+        .map_err(|_| crate::error::type_error("mask", "expected a numpy bool array"))?;
+    let ro = arr
+        .try_readonly()
+        .map_err(|e| AbotError::new_err(format!("mask: {e}")))?;
+    Ok(Some((
+        ro.as_array().iter().copied().collect(),
+        arr.shape().to_vec(),
+    )))
+}
+
+/// Per-dimension count, mean, std (ddof = 0), min, max and quantiles of a stream of rows,
+/// mergeable across episodes, workers and datasets. Quantiles come from a mergeable 2^16-bin
+/// histogram per dimension: within 3.1e-5 of the dimension's range of numpy.quantile on the
+/// pooled values; everything else is exact.
+#[pyclass(module = "abot_core.codec")]
+pub struct NormStats {
+    inner: CoreStats,
+}
+
+#[pymethods]
+impl NormStats {
+    #[new]
+    #[pyo3(signature = (dim, quantiles = vec![0.01, 0.99]))]
+    fn new(dim: usize, quantiles: Vec<f64>) -> PyResult<Self> {
+        Ok(Self {
+            inner: CoreStats::new(dim, &quantiles).map_err(codec_to_py)?,
+        })
+    }
+
+    /// Adds rows x (N, dim); mask (dim,) or (N, dim), False leaves values out. Returns self.
+    #[pyo3(signature = (x, mask = None))]
+    fn update<'py>(
+        mut slf: PyRefMut<'py, Self>,
+        x: &Bound<'py, PyAny>,
+        mask: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<PyRefMut<'py, Self>> {
+        let d = slf.inner.dim();
+        let x = Input::extract("x", x)?;
+        if x.shape().len() != 2 || x.shape()[1] != d {
+            return Err(AbotError::new_err(format!(
+                "x: expected shape (N, {d}), got {}",
+                fmt_shape(x.shape())
+            )));
+        }
+        let mask = mask_values(mask)?;
+        if let Some((_, shape)) = &mask {
+            if shape.as_slice() != [d] && shape.as_slice() != x.shape() {
+                return Err(AbotError::new_err(format!(
+                    "mask: expected shape ({d},) or {}, got {}",
+                    fmt_shape(x.shape()),
+                    fmt_shape(shape)
+                )));
+            }
+        }
+        let values = x.values()?;
+        let py = slf.py();
+        let inner = &mut slf.inner;
+        py.detach(|| inner.update(&values, mask.as_ref().map(|(m, _)| m.as_slice())))
+            .map_err(codec_to_py)?;
+        Ok(slf)
+    }
+
+    /// The statistics of self and other pooled (a new object).
+    fn merge(&self, other: &Self) -> PyResult<Self> {
+        Ok(Self {
+            inner: self.inner.merge(&other.inner).map_err(codec_to_py)?,
+        })
+    }
+
+    /// Values per row.
+    #[getter]
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+
+    /// The quantile levels reported.
+    #[getter]
+    fn quantiles(&self) -> Vec<f64> {
+        self.inner.levels().to_vec()
+    }
+
+    /// lerobot's stats.json keys: mean, std, min, max, count, q01, q99, ... as lists per
+    /// dimension. With sketch=True also `abot_sketch`, the state needed to merge later.
+    #[pyo3(signature = (*, sketch = false))]
+    fn to_dict<'py>(&self, py: Python<'py>, sketch: bool) -> PyResult<Bound<'py, PyAny>> {
+        let text = self.inner.to_json_string(sketch).map_err(codec_to_py)?;
+        py.import("json")?.call_method1("loads", (text,))
+    }
+
+    /// Statistics from to_dict()'s layout (or a lerobot stats.json feature entry). Without
+    /// `abot_sketch` the result normalises but cannot be updated or merged.
+    #[staticmethod]
+    #[pyo3(signature = (d, quantiles = vec![0.01, 0.99]))]
+    fn from_dict(py: Python<'_>, d: &Bound<'_, PyDict>, quantiles: Vec<f64>) -> PyResult<Self> {
+        let text: String = py.import("json")?.call_method1("dumps", (d,))?.extract()?;
+        Ok(Self {
+            inner: CoreStats::from_json_str(&text, &quantiles, "d").map_err(codec_to_py)?,
+        })
+    }
+
+    /// Writes to_dict(sketch=sketch) as JSON.
+    #[pyo3(signature = (path, *, sketch = false))]
+    fn save(&self, path: PathBuf, sketch: bool) -> PyResult<()> {
+        self.inner.save(&path, sketch).map_err(codec_to_py)
+    }
+
+    /// Reads a file written by save() (or a lerobot stats.json feature entry).
+    #[staticmethod]
+    #[pyo3(signature = (path, quantiles = vec![0.01, 0.99]))]
+    fn load(path: PathBuf, quantiles: Vec<f64>) -> PyResult<Self> {
+        Ok(Self {
+            inner: CoreStats::load(&path, &quantiles).map_err(codec_to_py)?,
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "NormStats(dim={}, count={:?})",
+            self.inner.dim(),
+            self.inner.count()
+        )
+    }
+}
+
+fn norm_common<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    stats: &NormStats,
+    mode: &str,
+    mask: Option<&Bound<'py, PyAny>>,
+    clip: bool,
+    inverse: bool,
+) -> PyResult<Bound<'py, PyAny>> {
+    let mode = NormMode::parse(mode).map_err(codec_to_py)?;
+    let d = stats.inner.dim();
+    let x = Input::extract("x", x)?;
+    let lead = x.lead(&[d], "rows of the statistics' dim")?;
+    let mask = mask_values(mask)?;
+    if let Some((_, shape)) = &mask {
+        if shape.as_slice() != [d] {
+            return Err(AbotError::new_err(format!(
+                "mask: expected shape ({d},), got {}",
+                fmt_shape(shape)
+            )));
+        }
+    }
+    let values = x.values()?;
+    let m = mask.as_ref().map(|(m, _)| m.as_slice());
+    let out = py
+        .detach(|| {
+            if inverse {
+                core_unnormalize(&values, &stats.inner, mode, m, clip)
+            } else {
+                core_normalize(&values, &stats.inner, mode, m, clip)
+            }
+        })
+        .map_err(codec_to_py)?;
+    output(py, out, &join(&lead, &[d]), x.is_f32())
+}
+
+/// Normalised x (..., dim): mode "min_max" ([min, max] -> [-1, 1]), "quantile" ([q01, q99] ->
+/// [-1, 1], clipped if clip) or "mean_std". Zero-range dims map to 0, masked (False) dims to 0.
+#[pyfunction]
+#[pyo3(signature = (x, stats, mode = "min_max", mask = None, clip = false))]
+fn normalize<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    stats: &NormStats,
+    mode: &str,
+    mask: Option<&Bound<'py, PyAny>>,
+    clip: bool,
+) -> PyResult<Bound<'py, PyAny>> {
+    norm_common(py, x, stats, mode, mask, clip, false)
+}
+
+/// The inverse of normalize with the same arguments; zero-range dims return their constant.
+#[pyfunction]
+#[pyo3(signature = (x, stats, mode = "min_max", mask = None, clip = false))]
+fn unnormalize<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    stats: &NormStats,
+    mode: &str,
+    mask: Option<&Bound<'py, PyAny>>,
+    clip: bool,
+) -> PyResult<Bound<'py, PyAny>> {
+    norm_common(py, x, stats, mode, mask, clip, true)
+}
+
+fn arm(name: &str) -> PyResult<Arm> {
+    Arm::parse(name).map_err(codec_to_py)
+}
+
+/// One arm's values x (..., 7) in the unified 14-value layout (..., 14) and its mask (14,):
+/// "right" fills 7:14 (where single-arm data goes), "left" 0:7, zeros elsewhere.
+#[pyfunction]
+#[pyo3(signature = (x, arm = "right"))]
+fn pad_to_dual<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    arm: &str,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let a = self::arm(arm)?;
+    let x = Input::extract("x", x)?;
+    let lead = x.lead(&[7], "one arm's [dx, dy, dz, rx, ry, rz, g]")?;
+    let (out, mask) = abot_codec::pad_to_dual(&x.values()?, a).map_err(codec_to_py)?;
+    let mask = numpy::PyArray1::from_slice(py, &mask).into_any();
+    Ok((output(py, out, &join(&lead, &[14]), x.is_f32())?, mask))
+}
+
+/// The inverse of pad_to_dual: the given arm's half (..., 7) of x (..., 14).
+#[pyfunction]
+#[pyo3(signature = (x, arm = "right"))]
+fn unpad_from_dual<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    arm: &str,
+) -> PyResult<Bound<'py, PyAny>> {
+    let a = self::arm(arm)?;
+    let x = Input::extract("x", x)?;
+    let lead = x.lead(&[14], "the unified [left | right] layout")?;
+    let out = abot_codec::unpad_from_dual(&x.values()?, a).map_err(codec_to_py)?;
+    output(py, out, &join(&lead, &[7]), x.is_f32())
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<NormStats>()?;
+    m.add_function(wrap_pyfunction!(normalize, m)?)?;
+    m.add_function(wrap_pyfunction!(unnormalize, m)?)?;
+    m.add_function(wrap_pyfunction!(pad_to_dual, m)?)?;
+    m.add_function(wrap_pyfunction!(unpad_from_dual, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,246 @@
+//! `abot_core.fast`: the FAST action tokenizer.
+
+use crate::array::{fmt_shape, output, Input};
+use crate::error::{codec_to_py, type_error, AbotError};
+use abot_codec::fast::{self, FastTokenizer as CoreFast, MAX_VOCAB_SIZE};
+use abot_codec::CodecError;
+use numpy::IntoPyArray;
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyInt, PyString};
+use std::path::PathBuf;
+
+/// `(T, D)` of a chunk batch `(N, T, D)` (or of one chunk `(T, D)` where `single` allows it).
+fn chunk_shape(x: &Input<'_>, single: bool) -> PyResult<(usize, usize)> {
+    match *x.shape() {
+        [_, t, d] => Ok((t, d)),
+        [t, d] if single => Ok((t, d)),
+        ref s => Err(AbotError::new_err(format!(
+            "{}: expected shape {}, got {}",
+            x.name,
+            if single {
+                "(N, T, D) or (T, D)"
+            } else {
+                "(N, T, D)"
+            },
+            fmt_shape(s)
+        ))),
+    }
+}
+
+fn at_least_one(arg: &'static str, v: i64) -> PyResult<usize> {
+    usize::try_from(v)
+        .ok()
+        .filter(|&v| v >= 1)
+        .ok_or_else(|| AbotError::new_err(format!("{arg}: must be at least 1, got {v}")))
+}
+
+fn path_arg(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<PathBuf> {
+    obj.extract()
+        .map_err(|_| type_error(arg, "expected a path (str or os.PathLike)"))
+}
+
+/// `tokens` as plain rows of ids. Any iterable of iterables of ints is accepted (lists, tuples,
+/// integer arrays). Ints beyond 64 bits cannot be ids: strict decoding reports them here; the
+/// relaxed mode marks them with a value that is outside every vocabulary, so they are skipped.
+fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<Vec<Vec<i64>>> {
+    let not_rows = || type_error("tokens", "expected a list of lists of int token ids");
+    if obj.is_instance_of::<PyString>() || obj.is_instance_of::<PyBytes>() {
+        return Err(not_rows());
+    }
+    let mut rows = Vec::new();
+    for (i, row) in obj.try_iter().map_err(|_| not_rows())?.enumerate() {
+        let row = row?;
+        if row.is_instance_of::<PyString>() || row.is_instance_of::<PyBytes>() {
+            return Err(not_rows());
+        }
+        let items = row.try_iter().map_err(|_| {
+            type_error(
+                "tokens",
+                format!(
+                    "tokens[{i}] must be a list of ints, got {}",
+                    row.get_type()
+                        .name()
+                        .map_or_else(|_| "?".into(), |n| n.to_string())
+                ),
+            )
+        })?;
+        let mut ids = Vec::new();
+        for (j, item) in items.enumerate() {
+            let item = item?;
+            match item.extract::<i64>() {
+                Ok(v) => ids.push(v),
+                Err(_) if item.is_instance_of::<PyInt>() => {
+                    if strict {
+                        return Err(AbotError::new_err(format!(
+                            "tokens[{i}]: id {item} at position {j} is outside the vocabulary"
+                        )));
+                    }
+                    ids.push(i64::MIN);
+                }
+                Err(_) => {
+                    return Err(type_error(
+                        "tokens",
+                        format!(
+                            "tokens[{i}][{j}] must be an int, got {}",
+                            item.get_type()
+                                .name()
+                                .map_or_else(|_| "?".into(), |n| n.to_string())
+                        ),
+                    ))
+                }
+            }
+        }
+        rows.push(ids);
+    }
+    Ok(rows)
+}
+
+/// The FAST action tokenizer (DCT + byte-level BPE), compatible with the reference processor.
+#[pyclass(frozen, module = "abot_core.fast")]
+pub struct FastTokenizer {
+    inner: CoreFast,
+}
+
+#[pymethods]
+impl FastTokenizer {
+    /// Fits `min_token` and the BPE to action chunks (N, T, D) (copies them to float64).
+    #[staticmethod]
+    #[pyo3(signature = (chunks, scale = 10.0, vocab_size = 1024))]
+    fn fit(
+        py: Python<'_>,
+        chunks: &Bound<'_, PyAny>,
+        scale: f64,
+        vocab_size: i64,
+    ) -> PyResult<Self> {
+        let vocab = usize::try_from(vocab_size)
+            .ok()
+            .filter(|v| (1..=MAX_VOCAB_SIZE).contains(v))
+            .ok_or_else(|| {
+                codec_to_py(CodecError::Value {
+                    arg: "vocab_size",
+                    message: format!("must be in 1..={MAX_VOCAB_SIZE}, got {vocab_size}"),
+                })
+            })?;
+        let x = Input::extract("chunks", chunks)?;
+        let (t, d) = chunk_shape(&x, false)?;
+        let values = x.values()?;
+        let inner = py
+            .detach(|| CoreFast::fit(&values, t, d, scale, vocab))
+            .map_err(codec_to_py)?;
+        Ok(Self { inner })
+    }
+
+    /// Token ids of each chunk of `chunks` (N, T, D) or of one chunk (T, D).
+    fn encode(&self, py: Python<'_>, chunks: &Bound<'_, PyAny>) -> PyResult<Vec<Vec<u32>>> {
+        let x = Input::extract("chunks", chunks)?;
+        let (t, d) = chunk_shape(&x, true)?;
+        let values = x.values()?;
+        py.detach(|| self.inner.encode(&values, t, d))
+            .map_err(codec_to_py)
+    }
+
+    /// Actions (N, T, D) float64 from token ids; `strict=False` also returns `valid` (N,).
+    #[pyo3(signature = (tokens, time_horizon, action_dim, *, strict = true))]
+    fn decode<'py>(
+        &self,
+        py: Python<'py>,
+        tokens: &Bound<'py, PyAny>,
+        time_horizon: i64,
+        action_dim: i64,
+        strict: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let t = at_least_one("time_horizon", time_horizon)?;
+        let d = at_least_one("action_dim", action_dim)?;
+        let rows = extract_tokens(tokens, strict)?;
+        let shape = [rows.len(), t, d];
+        if strict {
+            let out = py
+                .detach(|| self.inner.decode(&rows, t, d))
+                .map_err(codec_to_py)?;
+            output(py, out, &shape, false)
+        } else {
+            let (out, valid) = py
+                .detach(|| self.inner.decode_relaxed(&rows, t, d))
+                .map_err(codec_to_py)?;
+            let actions = output(py, out, &shape, false)?;
+            let valid = valid.into_pyarray(py).into_any();
+            Ok((actions, valid).into_pyobject(py)?.into_any())
+        }
+    }
+
+    /// Writes processor_config.json, tokenizer.json, tokenizer_config.json and
+    /// special_tokens_map.json into `directory` (created if missing).
+    fn save(&self, py: Python<'_>, directory: &Bound<'_, PyAny>) -> PyResult<()> {
+        let dir = path_arg("directory", directory)?;
+        py.detach(|| self.inner.save(&dir)).map_err(codec_to_py)
+    }
+
+    /// Reads a tokenizer saved by `save` or by the reference processor.
+    #[staticmethod]
+    fn load(py: Python<'_>, directory: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let dir = path_arg("directory", directory)?;
+        let inner = py.detach(|| CoreFast::load(&dir)).map_err(codec_to_py)?;
+        Ok(Self { inner })
+    }
+
+    /// The factor applied to DCT coefficients before rounding.
+    #[getter]
+    fn scale(&self) -> f64 {
+        self.inner.scale()
+    }
+
+    /// The vocabulary size asked for at fit.
+    #[getter]
+    fn vocab_size(&self) -> usize {
+        self.inner.vocab_size()
+    }
+
+    /// The smallest rounded scaled coefficient seen at fit.
+    #[getter]
+    fn min_token(&self) -> i64 {
+        self.inner.min_token()
+    }
+
+    /// T of the chunks seen at fit, or None.
+    #[getter]
+    fn time_horizon(&self) -> Option<usize> {
+        self.inner.time_horizon()
+    }
+
+    /// D of the chunks seen at fit, or None.
+    #[getter]
+    fn action_dim(&self) -> Option<usize> {
+        self.inner.action_dim()
+    }
+
+    /// Number of ids the BPE knows.
+    #[getter]
+    fn bpe_vocab_size(&self) -> usize {
+        self.inner.bpe_vocab_size()
+    }
+
+    fn __repr__(&self) -> String {
+        let opt = |v: Option<usize>| v.map_or_else(|| "None".into(), |v| v.to_string());
+        format!(
+            "FastTokenizer(scale={:?}, vocab_size={}, min_token={}, time_horizon={}, \
+             action_dim={})",
+            self.inner.scale(),
+            self.inner.vocab_size(),
+            self.inner.min_token(),
+            opt(self.inner.time_horizon()),
+            opt(self.inner.action_dim())
+        )
+    }
+}
+
+/// Registered with os.register_at_fork by abot_core.fast.
+#[pyfunction]
+fn _after_fork_in_child() {
+    fast::after_fork_in_child();
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<FastTokenizer>()?;
+    m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
+    Ok(())
+}
