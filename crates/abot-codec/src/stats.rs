@@ -13,6 +13,11 @@ use serde::{Deserialize, Serialize};
 
 /// Bins per histogram.
 const BINS: usize = 1 << 16;
+/// Rows per partial state in `update` (each costs a histogram per dimension, 512 KiB, and its
+/// merge). Fixed, so that results do not depend on the number of threads.
+const CHUNK_ROWS: usize = 1 << 20;
+/// Rows transposed at a time: a block of columns stays in L1/L2.
+const BLOCK_ROWS: usize = 2048;
 
 /// One dimension's histogram: bin `j` counts values in `[(base + j)·width, (base + j + 1)·width)`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -117,8 +122,13 @@ impl Sketch {
         if !self.covers(lo, hi) {
             self.widen(lo, hi);
         }
+        // 1/width is a power of two too (widths stay far from the subnormal range), so the
+        // product is as exact as the division.
+        // `base` is an integer and `v·inv ≥ base`, so truncating the difference is the floor of
+        // `v·inv` minus `base` (and avoids a libm floor call on baseline x86-64).
+        let inv = 1.0 / self.width;
         for &v in values {
-            let j = ((v / self.width).floor() - self.base) as usize;
+            let j = (v * inv - self.base) as usize;
             self.counts[j.min(BINS - 1)] += 1;
         }
     }
@@ -198,10 +208,16 @@ impl Dim {
             return;
         }
         let n = values.len() as f64;
-        let mean = values.iter().sum::<f64>() / n;
+        let (mut sum, mut lo, mut hi) = (0.0, f64::INFINITY, f64::NEG_INFINITY);
+        for &v in values {
+            sum += v;
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+        let mean = sum / n;
+        // Two passes (mean, then squared deviations) keep the variance accurate for data far
+        // from zero; the block is in cache.
         let m2 = values.iter().map(|v| (v - mean) * (v - mean)).sum();
-        let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
-        let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         self.merge_moments(values.len() as u64, mean, m2, lo, hi);
         self.sketch
             .get_or_insert_with(|| Sketch::new(lo, hi))
@@ -340,14 +356,38 @@ impl NormStats {
                 ),
             });
         }
-        self.dims.par_iter_mut().enumerate().for_each(|(j, dim)| {
-            let col: Vec<f64> = (0..n)
-                .map(|r| r * d + j)
-                .filter(|&i| included(i))
-                .map(|i| x[i])
-                .collect();
-            dim.update(&col);
-        });
+        // Rows are split into fixed chunks (one partial state each, merged in order, so the
+        // result does not depend on the thread count) and read block by block, each block
+        // transposed once: every value is loaded from memory once, not once per dimension.
+        let partials: Vec<Vec<Dim>> = (0..n.div_ceil(CHUNK_ROWS).max(1))
+            .into_par_iter()
+            .map(|c| {
+                let rows = c * CHUNK_ROWS..((c + 1) * CHUNK_ROWS).min(n);
+                let mut dims = vec![Dim::EMPTY; d];
+                let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(BLOCK_ROWS); d];
+                for start in rows.clone().step_by(BLOCK_ROWS) {
+                    let end = (start + BLOCK_ROWS).min(rows.end);
+                    cols.iter_mut().for_each(Vec::clear);
+                    for r in start..end {
+                        let row = &x[r * d..(r + 1) * d];
+                        for (j, (col, &v)) in cols.iter_mut().zip(row).enumerate() {
+                            if mask.is_none() || included(r * d + j) {
+                                col.push(v);
+                            }
+                        }
+                    }
+                    for (dim, col) in dims.iter_mut().zip(&cols) {
+                        dim.update(col);
+                    }
+                }
+                dims
+            })
+            .collect();
+        for part in &partials {
+            for (a, b) in self.dims.iter_mut().zip(part) {
+                a.merge(b);
+            }
+        }
         Ok(())
     }
 
