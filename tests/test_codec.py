@@ -20,8 +20,12 @@ def assert_matches_numpy(stats: NormStats, pooled: np.ndarray, levels=(0.01, 0.9
     d = stats.to_dict()
     rng_ = pooled.max(0) - pooled.min(0)
     assert d["count"] == [len(pooled)] * pooled.shape[1]
-    np.testing.assert_allclose(d["mean"], pooled.mean(0), rtol=1e-9, atol=1e-12 * np.abs(pooled).max())
-    np.testing.assert_allclose(d["std"], pooled.std(0), rtol=1e-9, atol=1e-12 * np.abs(pooled).max())
+    np.testing.assert_allclose(
+        d["mean"], pooled.mean(0), rtol=1e-9, atol=1e-12 * np.abs(pooled).max()
+    )
+    np.testing.assert_allclose(
+        d["std"], pooled.std(0), rtol=1e-9, atol=1e-12 * np.abs(pooled).max()
+    )
     assert d["min"] == pooled.min(0).tolist() and d["max"] == pooled.max(0).tolist()
     for level in levels:
         key = f"q{round(level * 100):02d}"
@@ -45,8 +49,10 @@ def test_offset_episodes_pool_exactly():
 @pytest.mark.parametrize("levels", [(0.01, 0.99), (0.01, 0.1, 0.5, 0.9, 0.99)])
 def test_streaming_batches_match_numpy(levels):
     data = np.concatenate(
-        [rng.normal(size=(20_000, 4)) * [1, 1e-3, 50, 1] + [0, 5, -3, 1e6],
-         rng.exponential(size=(20_000, 4)) * 1e3]
+        [
+            rng.normal(size=(20_000, 4)) * [1, 1e-3, 50, 1] + [0, 5, -3, 1e6],
+            rng.exponential(size=(20_000, 4)) * 1e3,
+        ]
     )
     rng.shuffle(data)
     stats = NormStats(4, quantiles=levels)
@@ -85,7 +91,9 @@ def test_masks_leave_values_out():
 
 
 def test_constant_and_tiny_ranges():
-    x = np.column_stack([np.full(100, 3.25), 1e-300 * rng.normal(size=100), 1e150 * rng.random(100)])
+    x = np.column_stack(
+        [np.full(100, 3.25), 1e-300 * rng.normal(size=100), 1e150 * rng.random(100)]
+    )
     s = NormStats(3).update(x)
     d = s.to_dict()
     assert d["q01"][0] == 3.25 and d["q99"][0] == 3.25 and d["std"][0] == 0.0
@@ -172,13 +180,17 @@ def test_bad_input():
         s.update(np.zeros((4, 3)), mask=np.array([1, 0, 1]))
     with pytest.raises(ValueError, match="other: dim 2 with quantiles .* cannot merge with dim 3"):
         s.merge(NormStats(2))
-    with pytest.raises(ValueError, match="mode: unknown value \"minmax\""):
+    with pytest.raises(ValueError, match='mode: unknown value "minmax"'):
         normalize(np.zeros((2, 3)), s, mode="minmax")
     with pytest.raises(ValueError, match="quantile mode needs the q01 quantile"):
-        normalize(np.zeros((2, 3)), NormStats(3, quantiles=(0.5,)).update(np.ones((2, 3))), mode="quantile")
+        normalize(
+            np.zeros((2, 3)),
+            NormStats(3, quantiles=(0.5,)).update(np.ones((2, 3))),
+            mode="quantile",
+        )
     with pytest.raises(ValueError, match=r"x: expected shape \(\.\.\., 7\)"):
         pad_to_dual(np.zeros((2, 6)))
-    with pytest.raises(ValueError, match="arm: unknown value \"middle\""):
+    with pytest.raises(ValueError, match='arm: unknown value "middle"'):
         pad_to_dual(np.zeros(7), arm="middle")
     with pytest.raises(ValueError, match=r"x\[1, 3\] is inf"):
         pad_to_dual(np.array([np.zeros(7), [0, 0, 0, np.inf, 0, 0, 0]]))
@@ -189,10 +201,14 @@ def test_corrupt_statistics_files(tmp_path):
     p.write_text("{not json")
     with pytest.raises(ValueError, match=r"s\.json: not valid JSON"):
         NormStats.load(p)
-    p.write_text(json.dumps({"mean": [0.0], "std": [1.0], "min": [0.0], "max": [1.0], "count": [3]}))
+    p.write_text(
+        json.dumps({"mean": [0.0], "std": [1.0], "min": [0.0], "max": [1.0], "count": [3]})
+    )
     with pytest.raises(ValueError, match=r"s\.json: missing list \"q01\""):
         NormStats.load(p)
-    p.write_text(json.dumps({"mean": [0.0, 1.0], "std": [1.0], "min": [0.0], "max": [1.0], "count": [3]}))
+    p.write_text(
+        json.dumps({"mean": [0.0, 1.0], "std": [1.0], "min": [0.0], "max": [1.0], "count": [3]})
+    )
     with pytest.raises(ValueError, match="std has 1 values but mean has 2"):
         NormStats.load(p)
     with pytest.raises(ValueError, match="cannot read"):

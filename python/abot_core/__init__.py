@@ -1,6 +1,7 @@
 """abot_core: the Rust core of ABot (rotations, pose deltas, URDF forward kinematics).
 
-Submodules: :mod:`abot_core.rotation`, :mod:`abot_core.kinematics`, :mod:`abot_core.codec`. Every function takes numpy
+Submodules: :mod:`abot_core.rotation`, :mod:`abot_core.kinematics`,
+:mod:`abot_core.codec`. Every function takes numpy
 arrays with any leading batch dimensions (float32 or float64, any strides), computes in float64,
 and raises :class:`AbotError` (a ``ValueError``) naming the argument and the first bad index.
 """

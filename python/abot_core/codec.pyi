@@ -11,7 +11,17 @@ from typing import Any, Literal, final
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["NormStats", "normalize", "pad_to_dual", "unnormalize", "unpad_from_dual"]
+__all__ = [
+    "ActionSpec",
+    "NormStats",
+    "from_unified",
+    "normalize",
+    "pad_to_dual",
+    "to_unified",
+    "unified_state",
+    "unnormalize",
+    "unpad_from_dual",
+]
 
 _Array = npt.NDArray[np.floating[Any]]
 _Mask = npt.NDArray[np.bool_]
@@ -29,7 +39,9 @@ class NormStats:
     dimension's range of ``numpy.quantile`` on the pooled values (default "linear" method).
     """
 
-    def __init__(self, dim: int, quantiles: tuple[float, ...] | list[float] = (0.01, 0.99)) -> None: ...
+    def __new__(
+        cls, dim: int, quantiles: tuple[float, ...] | list[float] = (0.01, 0.99)
+    ) -> NormStats: ...
     def update(self, x: _In, mask: _Mask | None = None) -> NormStats:
         """Adds rows ``x`` (N, dim); ``mask`` (dim,) or (N, dim), False leaves values out.
         Returns self.
@@ -81,3 +93,72 @@ def pad_to_dual(x: _In, arm: Literal["left", "right"] = "right") -> tuple[_Array
 
 def unpad_from_dual(x: _In, arm: Literal["left", "right"] = "right") -> _Array:
     """The inverse of :func:`pad_to_dual`: the arm's half (..., 7) of ``x`` (..., 14)."""
+
+@final
+class ActionSpec:
+    """What each value of a source's action and state vectors means, validated.
+
+    Layout (TOML shown; JSON and dicts take the same keys)::
+
+        action_dim = 7
+        state_dim = 8
+        ignore = []                      # action indices the unified space drops
+        [[arms]]                         # one or two
+        side = "right"                   # single-arm sources: right
+        action = { type = "delta", frame = "base", position = [0, 3], rotation = [3, 6],
+                   repr = "rotvec", position_scale = 1.0 }
+        #  or { type = "absolute", position = [...], rotation = [...], repr = "..." }
+        #  or { type = "joints", indices = [0, 7] }          (targets of the state's chain)
+        state = { type = "pose", position = [0, 3], rotation = [3, 6], repr = "rotvec" }
+        #  or { type = "pose", position = [0, 3], fixed_rotation = [rx, ry, rz] }
+        #  or { type = "joints", indices = [0, 7], urdf = "...", base_link = "...",
+        #       tip_link = "...", tcp = [x, y, z, roll, pitch, yaw] }
+        gripper = { action = 6, state = 6, open = -1.0, closed = 1.0 }
+
+    Slices are ``[start, end)``. A rotation absent from a delta or absolute action means no
+    rotation is commanded. Every action index must belong to an arm or to ``ignore``.
+
+    Raises:
+        AbotError: overlapping slices, a rotation without ``repr`` (or of the wrong width), a
+            gripper whose open and closed values coincide, indices beyond the vectors, action
+            indices nobody describes, unknown fields, unreadable files.
+    """
+
+    @staticmethod
+    def load(path: str | PathLike[str]) -> ActionSpec: ...
+    @staticmethod
+    def from_toml(text: str) -> ActionSpec: ...
+    @staticmethod
+    def from_json(text: str) -> ActionSpec: ...
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> ActionSpec: ...
+    def to_toml(self) -> str: ...
+    def to_json(self) -> str: ...
+    def to_dict(self) -> dict[str, Any]: ...
+    def save(self, path: str | PathLike[str]) -> None:
+        """Writes TOML or JSON, after the file's extension."""
+    @property
+    def action_dim(self) -> int: ...
+    @property
+    def state_dim(self) -> int: ...
+    @property
+    def mask(self) -> _Mask:
+        """The (14,) mask of the unified dims this source fills."""
+
+def to_unified(actions: _In, states: _In, spec: ActionSpec) -> tuple[_Array, _Mask]:
+    """Native actions (T, action_dim) and the states (T, state_dim) they were taken in to
+    unified actions (T, 14) and the (14,) mask: per arm the end-effector-frame step
+    [dx, dy, dz, rx, ry, rz] from the state's pose to the commanded one, and the gripper in
+    [0 open, 1 closed]. Joint-space sources go through forward kinematics."""
+
+def unified_state(states: _In, spec: ActionSpec) -> _Array:
+    """Absolute end-effector poses (T, 14) per arm in the base frame, [x, y, z, rx, ry, rz, g]."""
+
+def from_unified(unified: _In, states: _In, spec: ActionSpec) -> _Array:
+    """Unified actions (T, 14) back to native actions (T, action_dim), given the states each was
+    predicted in; ignored indices are 0 and quaternions come out with w >= 0.
+
+    Raises:
+        AbotError: joint-position action sources (this needs inverse kinematics, which
+            abot_core does not have yet).
+    """

@@ -27,13 +27,17 @@ const SMALL_ANGLE: f64 = 1e-3;
 // ---------------------------------------------------------------------------------------------
 // Small vector and quaternion algebra.
 
+/// Dot product.
 #[inline]
-pub(crate) fn dot3(a: Vec3, b: Vec3) -> f64 {
+#[must_use]
+pub fn dot3(a: Vec3, b: Vec3) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
+/// Cross product `a × b`.
 #[inline]
-pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
+#[must_use]
+pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
     [
         a[1] * b[2] - a[2] * b[1],
         a[2] * b[0] - a[0] * b[2],
@@ -41,18 +45,24 @@ pub(crate) fn cross(a: Vec3, b: Vec3) -> Vec3 {
     ]
 }
 
+/// `a · s`.
 #[inline]
-pub(crate) fn scale3(a: Vec3, s: f64) -> Vec3 {
+#[must_use]
+pub fn scale3(a: Vec3, s: f64) -> Vec3 {
     [a[0] * s, a[1] * s, a[2] * s]
 }
 
+/// `a + b`.
 #[inline]
-pub(crate) fn add3(a: Vec3, b: Vec3) -> Vec3 {
+#[must_use]
+pub fn add3(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 
+/// `a − b`.
 #[inline]
-pub(crate) fn sub3(a: Vec3, b: Vec3) -> Vec3 {
+#[must_use]
+pub fn sub3(a: Vec3, b: Vec3) -> Vec3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 

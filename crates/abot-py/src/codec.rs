@@ -40,7 +40,7 @@ pub struct NormStats {
 #[pymethods]
 impl NormStats {
     #[new]
-    #[pyo3(signature = (dim, quantiles = vec![0.01, 0.99]))]
+    #[pyo3(signature = (dim, quantiles = vec![0.01, 0.99]), text_signature = "(dim, quantiles=(0.01, 0.99))")]
     fn new(dim: usize, quantiles: Vec<f64>) -> PyResult<Self> {
         Ok(Self {
             inner: CoreStats::new(dim, &quantiles).map_err(codec_to_py)?,
@@ -110,7 +110,7 @@ impl NormStats {
     /// Statistics from to_dict()'s layout (or a lerobot stats.json feature entry). Without
     /// `abot_sketch` the result normalises but cannot be updated or merged.
     #[staticmethod]
-    #[pyo3(signature = (d, quantiles = vec![0.01, 0.99]))]
+    #[pyo3(signature = (d, quantiles = vec![0.01, 0.99]), text_signature = "(d, quantiles=(0.01, 0.99))")]
     fn from_dict(py: Python<'_>, d: &Bound<'_, PyDict>, quantiles: Vec<f64>) -> PyResult<Self> {
         let text: String = py.import("json")?.call_method1("dumps", (d,))?.extract()?;
         Ok(Self {
@@ -126,7 +126,7 @@ impl NormStats {
 
     /// Reads a file written by save() (or a lerobot stats.json feature entry).
     #[staticmethod]
-    #[pyo3(signature = (path, quantiles = vec![0.01, 0.99]))]
+    #[pyo3(signature = (path, quantiles = vec![0.01, 0.99]), text_signature = "(path, quantiles=(0.01, 0.99))")]
     fn load(path: PathBuf, quantiles: Vec<f64>) -> PyResult<Self> {
         Ok(Self {
             inner: CoreStats::load(&path, &quantiles).map_err(codec_to_py)?,
@@ -249,5 +249,177 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(unnormalize, m)?)?;
     m.add_function(wrap_pyfunction!(pad_to_dual, m)?)?;
     m.add_function(wrap_pyfunction!(unpad_from_dual, m)?)?;
+    register_spec(m)
+}
+
+/// A source's action and state layout (see abot_core.codec.ActionSpec in the stubs).
+#[pyclass(frozen, module = "abot_core.codec")]
+pub struct ActionSpec {
+    inner: abot_codec::spec::Resolved,
+}
+
+fn resolved(spec: abot_codec::ActionSpec) -> PyResult<ActionSpec> {
+    Ok(ActionSpec {
+        inner: spec.resolve().map_err(codec_to_py)?,
+    })
+}
+
+#[pymethods]
+impl ActionSpec {
+    /// Reads and validates a .toml or .json spec file.
+    #[staticmethod]
+    fn load(path: PathBuf) -> PyResult<Self> {
+        resolved(abot_codec::ActionSpec::load(&path).map_err(codec_to_py)?)
+    }
+
+    /// Parses and validates TOML text.
+    #[staticmethod]
+    fn from_toml(text: &str) -> PyResult<Self> {
+        resolved(abot_codec::ActionSpec::from_toml(text, "<toml>").map_err(codec_to_py)?)
+    }
+
+    /// Parses and validates JSON text.
+    #[staticmethod]
+    fn from_json(text: &str) -> PyResult<Self> {
+        resolved(abot_codec::ActionSpec::from_json(text, "<json>").map_err(codec_to_py)?)
+    }
+
+    /// Validates a dict with the TOML/JSON layout.
+    #[staticmethod]
+    fn from_dict(py: Python<'_>, d: &Bound<'_, PyDict>) -> PyResult<Self> {
+        let text: String = py.import("json")?.call_method1("dumps", (d,))?.extract()?;
+        resolved(abot_codec::ActionSpec::from_json(&text, "<dict>").map_err(codec_to_py)?)
+    }
+
+    /// The spec as TOML text.
+    fn to_toml(&self) -> PyResult<String> {
+        self.inner.spec.to_toml().map_err(codec_to_py)
+    }
+
+    /// The spec as JSON text.
+    fn to_json(&self) -> PyResult<String> {
+        self.inner.spec.to_json().map_err(codec_to_py)
+    }
+
+    /// The spec as a dict.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        py.import("json")?.call_method1("loads", (self.to_json()?,))
+    }
+
+    /// Writes the spec; the format follows the extension (.toml or .json).
+    fn save(&self, path: PathBuf) -> PyResult<()> {
+        let text = match path.extension().and_then(|e| e.to_str()) {
+            Some("toml") => self.to_toml()?,
+            Some("json") => self.to_json()?,
+            _ => {
+                return Err(AbotError::new_err(format!(
+                    "{}: expected a .toml or .json file",
+                    path.display()
+                )))
+            }
+        };
+        std::fs::write(&path, text)
+            .map_err(|e| AbotError::new_err(format!("{}: cannot write: {e}", path.display())))
+    }
+
+    /// Length of the native action vector.
+    #[getter]
+    fn action_dim(&self) -> usize {
+        self.inner.spec.action_dim
+    }
+
+    /// Length of the native state vector.
+    #[getter]
+    fn state_dim(&self) -> usize {
+        self.inner.spec.state_dim
+    }
+
+    /// The (14,) mask of the unified dims this source fills.
+    #[getter]
+    fn mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyAny> {
+        numpy::PyArray1::from_slice(py, &abot_codec::unified::mask(&self.inner)).into_any()
+    }
+}
+
+fn rows<'py>(x: &Input<'py>, dim: usize, what: &str) -> PyResult<usize> {
+    match x.shape() {
+        [n, d] if *d == dim => Ok(*n),
+        s => Err(AbotError::new_err(format!(
+            "{}: expected shape (T, {dim}) for {what}, got {}",
+            x.name,
+            fmt_shape(s)
+        ))),
+    }
+}
+
+/// Native actions (T, action_dim) and states (T, state_dim) to unified actions (T, 14) —
+/// end-effector-frame step deltas, rotation vectors, gripper in [0 open, 1 closed] — and the
+/// (14,) mask.
+#[pyfunction]
+fn to_unified<'py>(
+    py: Python<'py>,
+    actions: &Bound<'py, PyAny>,
+    states: &Bound<'py, PyAny>,
+    spec: &ActionSpec,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let (a, s) = (
+        Input::extract("actions", actions)?,
+        Input::extract("states", states)?,
+    );
+    let n = rows(&a, spec.inner.spec.action_dim, "native actions")?;
+    rows(&s, spec.inner.spec.state_dim, "native states")?;
+    let (av, sv) = (a.values()?, s.values()?);
+    let (out, mask) = py
+        .detach(|| abot_codec::to_unified(&av, &sv, &spec.inner))
+        .map_err(codec_to_py)?;
+    Ok((
+        output(py, out, &[n, 14], false)?,
+        numpy::PyArray1::from_slice(py, &mask).into_any(),
+    ))
+}
+
+/// Absolute end-effector poses (T, 14) per arm in the base frame: [x, y, z, rx, ry, rz, g].
+#[pyfunction]
+fn unified_state<'py>(
+    py: Python<'py>,
+    states: &Bound<'py, PyAny>,
+    spec: &ActionSpec,
+) -> PyResult<Bound<'py, PyAny>> {
+    let s = Input::extract("states", states)?;
+    let n = rows(&s, spec.inner.spec.state_dim, "native states")?;
+    let sv = s.values()?;
+    let out = py
+        .detach(|| abot_codec::unified_state(&sv, &spec.inner))
+        .map_err(codec_to_py)?;
+    output(py, out, &[n, 14], false)
+}
+
+/// Unified actions (T, 14) back to native actions (T, action_dim), given the states (T,
+/// state_dim) the robot was in when each was predicted.
+#[pyfunction]
+fn from_unified<'py>(
+    py: Python<'py>,
+    unified: &Bound<'py, PyAny>,
+    states: &Bound<'py, PyAny>,
+    spec: &ActionSpec,
+) -> PyResult<Bound<'py, PyAny>> {
+    let (u, s) = (
+        Input::extract("unified", unified)?,
+        Input::extract("states", states)?,
+    );
+    let n = rows(&u, 14, "unified actions")?;
+    rows(&s, spec.inner.spec.state_dim, "native states")?;
+    let (uv, sv) = (u.values()?, s.values()?);
+    let out = py
+        .detach(|| abot_codec::from_unified(&uv, &sv, &spec.inner))
+        .map_err(codec_to_py)?;
+    output(py, out, &[n, spec.inner.spec.action_dim], false)
+}
+
+pub fn register_spec(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<ActionSpec>()?;
+    m.add_function(wrap_pyfunction!(to_unified, m)?)?;
+    m.add_function(wrap_pyfunction!(unified_state, m)?)?;
+    m.add_function(wrap_pyfunction!(from_unified, m)?)?;
     Ok(())
 }

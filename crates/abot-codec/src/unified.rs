@@ -1,0 +1,255 @@
+//! The unified 14-D action space: native actions and states to end-effector-frame step deltas
+//! and absolute poses, and predicted unified actions back to native commands.
+//!
+//! Per arm `[dx, dy, dz, rx, ry, rz, g]`: the step from the current end-effector pose (the
+//! state at t) to the commanded one, in the end-effector frame, rotation as a rotation vector,
+//! gripper in [0 open, 1 closed]. Single-arm sources fill the right half; the mask marks the
+//! dims that carry data. One unified action per native action (T' = T).
+
+use crate::error::{CodecError, Result};
+use crate::spec::{Resolved, ResolvedAction, ResolvedArm, ResolvedState, Slice};
+use abot_kinematics::rotation::{
+    add3, quat_conj, quat_mul, quat_rotate, quat_to_rotvec_unit, rotvec_to_quat, sub3, Quat, Repr,
+    Vec3,
+};
+use abot_kinematics::Frame;
+
+fn at(v: &[f64], s: Slice) -> &[f64] {
+    &v[s[0]..s[1]]
+}
+
+fn vec3(v: &[f64]) -> Vec3 {
+    [v[0], v[1], v[2]]
+}
+
+fn item(arg: &'static str, t: usize, what: &str, e: impl std::fmt::Display) -> CodecError {
+    CodecError::Value {
+        arg,
+        message: format!("{arg}[{t}] ({what}): {e}"),
+    }
+}
+
+fn check_rows(arg: &'static str, x: &[f64], dim: usize) -> Result<usize> {
+    if dim == 0 || !x.len().is_multiple_of(dim) {
+        return Err(CodecError::Shape {
+            arg,
+            message: format!("{} values do not split into rows of {dim}", x.len()),
+        });
+    }
+    if let Some(i) = x.iter().position(|v| !v.is_finite()) {
+        return Err(CodecError::Value {
+            arg,
+            message: format!("{arg}[{}, {}] is {}", i / dim, i % dim, x[i]),
+        });
+    }
+    Ok(x.len() / dim)
+}
+
+/// The end-effector pose (position, unit quaternion) an arm's state row describes.
+fn state_pose(arm: &ResolvedArm, row: &[f64], t: usize) -> Result<(Vec3, Quat)> {
+    match &arm.state {
+        ResolvedState::Pose { position, rotation } => {
+            let q = match rotation {
+                Ok((s, repr)) => repr
+                    .to_quat(at(row, *s))
+                    .map_err(|e| item("states", t, "rotation", e))?,
+                Err(fixed) => rotvec_to_quat(*fixed),
+            };
+            Ok((vec3(at(row, *position)), q))
+        }
+        ResolvedState::Joints { indices, chain } => fk(chain, at(row, *indices)),
+    }
+}
+
+fn fk(chain: &abot_kinematics::Chain, q: &[f64]) -> Result<(Vec3, Quat)> {
+    let (p, quat) = chain.fk_pos_quat(q, 1)?;
+    Ok((vec3(&p), [quat[0], quat[1], quat[2], quat[3]]))
+}
+
+fn gripper_to_unit(raw: f64, open: f64, closed: f64) -> f64 {
+    (raw - open) / (closed - open)
+}
+
+/// Absolute end-effector poses `[x, y, z, rx, ry, rz, g]` per arm in the base frame,
+/// `t·14` values for `t` state rows. Dims without data are 0.
+pub fn unified_state(states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
+    let n = check_rows("states", states, spec.spec.state_dim)?;
+    let mut out = vec![0.0; n * 14];
+    for (t, row) in states.chunks_exact(spec.spec.state_dim).enumerate() {
+        for arm in &spec.arms {
+            let (p, q) = state_pose(arm, row, t)?;
+            let o = &mut out[t * 14 + arm.side.offset()..][..7];
+            o[..3].copy_from_slice(&p);
+            o[3..6].copy_from_slice(&quat_to_rotvec_unit(q));
+            if let Some(g) = arm
+                .gripper
+                .as_ref()
+                .and_then(|g| g.state.map(|s| gripper_to_unit(row[s], g.open, g.closed)))
+            {
+                o[6] = g;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The (14,) mask of the dims that carry data.
+#[must_use]
+pub fn mask(spec: &Resolved) -> [bool; 14] {
+    let mut m = [false; 14];
+    for arm in &spec.arms {
+        let o = arm.side.offset();
+        m[o..o + 6].fill(true);
+        m[o + 6] = arm.gripper.is_some();
+    }
+    m
+}
+
+/// Native actions (`t·action_dim`) and states (`t·state_dim`) to unified actions (`t·14`).
+pub fn to_unified(
+    actions: &[f64],
+    states: &[f64],
+    spec: &Resolved,
+) -> Result<(Vec<f64>, [bool; 14])> {
+    let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
+    let n = check_rows("actions", actions, ad)?;
+    let ns = check_rows("states", states, sd)?;
+    if n != ns {
+        return Err(CodecError::Shape {
+            arg: "states",
+            message: format!("{ns} rows but actions has {n}; one state per action"),
+        });
+    }
+    let mut out = vec![0.0; n * 14];
+    for t in 0..n {
+        let (a, s) = (
+            &actions[t * ad..(t + 1) * ad],
+            &states[t * sd..(t + 1) * sd],
+        );
+        for arm in &spec.arms {
+            let o = &mut out[t * 14 + arm.side.offset()..][..7];
+            let (dp, dr) = arm_delta(arm, a, s, t)?;
+            o[..3].copy_from_slice(&dp);
+            o[3..6].copy_from_slice(&dr);
+            if let Some(g) = &arm.gripper {
+                o[6] = gripper_to_unit(a[g.action], g.open, g.closed);
+            }
+        }
+    }
+    Ok((out, mask(spec)))
+}
+
+/// The end-effector-frame step `(Δp, Δrotvec)` one arm's action commands.
+fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3, Vec3)> {
+    let (p, q) = state_pose(arm, s, t)?;
+    let toward = |target_p: Vec3, target_q: Quat| {
+        let inv = quat_conj(q);
+        let dp = quat_rotate(inv, sub3(target_p, p));
+        (dp, quat_to_rotvec_unit(quat_mul(inv, target_q)))
+    };
+    Ok(match &arm.action {
+        ResolvedAction::Absolute { position, rotation } => {
+            let target_q = match rotation {
+                Some((sl, repr)) => repr
+                    .to_quat(at(a, *sl))
+                    .map_err(|e| item("actions", t, "rotation", e))?,
+                None => q,
+            };
+            toward(vec3(at(a, *position)), target_q)
+        }
+        ResolvedAction::Joints { indices } => {
+            // Validation pairs joint actions with a joint state.
+            let ResolvedState::Joints { chain, .. } = &arm.state else {
+                return Err(CodecError::Value {
+                    arg: "spec",
+                    message: "joint actions need a joint state".into(),
+                });
+            };
+            let (tp, tq) = fk(chain, at(a, *indices))?;
+            toward(tp, tq)
+        }
+        ResolvedAction::Delta {
+            frame,
+            position,
+            rotation,
+            position_scale,
+        } => {
+            let dp = vec3(at(a, *position)).map(|v| v * position_scale);
+            let dr = match rotation {
+                Some((sl, repr)) => quat_to_rotvec_unit(
+                    repr.to_quat(at(a, *sl))
+                        .map_err(|e| item("actions", t, "rotation", e))?,
+                ),
+                None => [0.0; 3],
+            };
+            match frame {
+                Frame::Ee => (dp, dr),
+                Frame::Base => (quat_rotate(quat_conj(q), dp), quat_rotate(quat_conj(q), dr)),
+            }
+        }
+    })
+}
+
+/// Unified actions (`t·14`) back to native actions (`t·action_dim`) given the states the
+/// robot was in: what a deployed policy sends. Ignored action indices are 0; quaternions come
+/// out with w ≥ 0.
+pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
+    let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
+    let n = check_rows("unified", unified, 14)?;
+    let ns = check_rows("states", states, sd)?;
+    if n != ns {
+        return Err(CodecError::Shape {
+            arg: "states",
+            message: format!("{ns} rows but unified has {n}; one state per action"),
+        });
+    }
+    let mut out = vec![0.0; n * ad];
+    for t in 0..n {
+        let s = &states[t * sd..(t + 1) * sd];
+        let a = &mut out[t * ad..(t + 1) * ad];
+        for arm in &spec.arms {
+            let u = &unified[t * 14 + arm.side.offset()..][..7];
+            let (dp, dr) = (vec3(&u[..3]), vec3(&u[3..6]));
+            let (p, q) = state_pose(arm, s, t)?;
+            match &arm.action {
+                ResolvedAction::Absolute { position, rotation } => {
+                    a[position[0]..position[1]].copy_from_slice(&add3(p, quat_rotate(q, dp)));
+                    if let Some((sl, repr)) = rotation {
+                        write(*repr, quat_mul(q, rotvec_to_quat(dr)), &mut a[sl[0]..sl[1]]);
+                    }
+                }
+                ResolvedAction::Delta {
+                    frame,
+                    position,
+                    rotation,
+                    position_scale,
+                } => {
+                    let (dp, dr) = match frame {
+                        Frame::Ee => (dp, dr),
+                        Frame::Base => (quat_rotate(q, dp), quat_rotate(q, dr)),
+                    };
+                    a[position[0]..position[1]].copy_from_slice(&dp.map(|v| v / position_scale));
+                    if let Some((sl, repr)) = rotation {
+                        write(*repr, rotvec_to_quat(dr), &mut a[sl[0]..sl[1]]);
+                    }
+                }
+                ResolvedAction::Joints { .. } => {
+                    return Err(CodecError::Value {
+                        arg: "spec",
+                        message: "from_unified for joint-position actions needs inverse kinematics, which abot_core does not have yet".into(),
+                    });
+                }
+            }
+            if let Some(g) = &arm.gripper {
+                a[g.action] = g.open + u[6] * (g.closed - g.open);
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn write(repr: Repr, q: Quat, out: &mut [f64]) {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    let q = abot_kinematics::rotation::quat_canonical(q.map(|v| v / n));
+    repr.write_quat(q, out);
+}
