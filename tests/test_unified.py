@@ -196,8 +196,46 @@ tip_link = "panda_hand"
     assert np.abs(u[:, 10:13] - Rotation.from_matrix(rel[:, :3, :3]).as_rotvec()).max() <= 1e-12
     st = unified_state(states, spec)
     assert np.abs(st[:, 7:10] - tq[:, :3, 3]).max() <= 1e-12
-    with pytest.raises(ValueError, match="needs inverse kinematics"):
-        from_unified(u, states, spec)
+    # Panda has 7 joints: a pose has a family of joint solutions, and inverse kinematics returns
+    # one near the state, not necessarily the recorded one. The round trip holds at the pose.
+    back = from_unified(u, states, spec)
+    assert np.abs(to_unified(back, states, spec)[0] - u).max() <= 1e-9
+    assert np.abs(back[:, 7] - actions[:, 7]).max() <= 1e-15
+    assert np.abs(back[:, :7] - q).max() < 0.2
+
+
+def test_six_joint_arm_round_trips_in_joint_space(tmp_path):
+    urdf = arm_urdf("ur5")
+    path = tmp_path / "ur5.json"
+    spec = {
+        "action_dim": 6,
+        "state_dim": 6,
+        "arms": [
+            {
+                "side": "right",
+                "action": {"type": "joints", "indices": [0, 6]},
+                "state": {
+                    "type": "joints",
+                    "indices": [0, 6],
+                    "urdf": str(urdf),
+                    "base_link": "base_link",
+                    "tip_link": "tool0",
+                },
+            }
+        ],
+    }
+    path.write_text(__import__("json").dumps(spec))
+    spec = ActionSpec.load(path)
+    # Away from the elbow (q2 = 0) and wrist (q4 = 0) singularities, where a pose has isolated
+    # joint solutions and the one by the state is the recorded one.
+    q = rng.uniform(-2, 2, size=(T, 6))
+    q[:, 2] = rng.uniform(0.5, 2.5, T) * rng.choice([-1, 1], T)
+    q[:, 4] = rng.uniform(0.5, 2.5, T) * rng.choice([-1, 1], T)
+    target = q + rng.normal(scale=0.02, size=(T, 6))
+    u, _ = to_unified(target, q, spec)
+    back = from_unified(u, q, spec)
+    wrong = np.abs(back - target).max(axis=1) > 1e-9
+    assert not wrong.any(), (np.flatnonzero(wrong), np.abs(back - target).max(axis=1)[wrong])
 
 
 def test_spec_files_round_trip(tmp_path):

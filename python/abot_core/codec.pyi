@@ -156,9 +156,10 @@ def unified_state(states: _In, spec: ActionSpec) -> _Array:
 
 def from_unified(unified: _In, states: _In, spec: ActionSpec) -> _Array:
     """Unified actions (T, 14) back to native actions (T, action_dim), given the states each was
-    predicted in; ignored indices are 0 and quaternions come out with w >= 0.
+    predicted in; ignored indices are 0 and quaternions come out with w >= 0. Joint targets come
+    from inverse kinematics seeded at the state's joints: exact for 6-joint arms away from
+    singularities; for redundant arms one solution of the family, the one nearest the state.
 
     Raises:
-        AbotError: joint-position action sources (this needs inverse kinematics, which
-            abot_core does not have yet).
+        AbotError: a pose inverse kinematics cannot reach (naming the row).
     """

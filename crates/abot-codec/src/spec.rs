@@ -228,7 +228,9 @@ fn repr_of(arm: usize, part: &str, repr: Option<&String>, slice: Slice) -> Resul
     Ok(repr)
 }
 
-/// Marks `slice` as used in `owner`, refusing overlaps and indices beyond `len`.
+/// Marks `slice` of the `what` vector as used by `name`, refusing overlaps and indices beyond
+/// the vector.
+#[allow(clippy::needless_pass_by_value)] // every caller builds the name just for this call
 fn claim(used: &mut [Option<String>], what: &str, slice: Slice, name: String) -> Result<()> {
     let [a, b] = slice;
     if a >= b {
@@ -481,7 +483,8 @@ impl ActionSpec {
                         format!("arms[{k}].gripper.state"),
                     )?;
                 }
-                if !(g.open.is_finite() && g.closed.is_finite()) || g.open == g.closed {
+                if !(g.open.is_finite() && g.closed.is_finite()) || (g.open - g.closed).abs() == 0.0
+                {
                     return Err(bad(format!(
                         "arms[{k}].gripper: open ({}) and closed ({}) must be finite and differ",
                         g.open, g.closed

@@ -9,9 +9,10 @@
 use crate::error::{CodecError, Result};
 use crate::spec::{Resolved, ResolvedAction, ResolvedArm, ResolvedState, Slice};
 use abot_kinematics::rotation::{
-    add3, quat_conj, quat_mul, quat_rotate, quat_to_rotvec_unit, rotvec_to_quat, sub3, Quat, Repr,
-    Vec3,
+    add3, quat_conj, quat_mul, quat_rotate, quat_to_matrix, quat_to_rotvec_unit, rotvec_to_quat,
+    sub3, Quat, Repr, Vec3,
 };
+use abot_kinematics::urdf::Pose;
 use abot_kinematics::Frame;
 
 fn at(v: &[f64], s: Slice) -> &[f64] {
@@ -192,7 +193,8 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
 
 /// Unified actions (`t·14`) back to native actions (`t·action_dim`) given the states the
 /// robot was in: what a deployed policy sends. Ignored action indices are 0; quaternions come
-/// out with w ≥ 0.
+/// out with w ≥ 0; joint targets come from inverse kinematics seeded at the state's joints
+/// (for an arm with more than 6 joints, the solution nearest that seed).
 pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
     let n = check_rows("unified", unified, 14)?;
@@ -233,11 +235,23 @@ pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<
                         write(*repr, rotvec_to_quat(dr), &mut a[sl[0]..sl[1]]);
                     }
                 }
-                ResolvedAction::Joints { .. } => {
-                    return Err(CodecError::Value {
-                        arg: "spec",
-                        message: "from_unified for joint-position actions needs inverse kinematics, which abot_core does not have yet".into(),
-                    });
+                ResolvedAction::Joints { indices } => {
+                    // Validation pairs joint actions with a joint state.
+                    let ResolvedState::Joints { indices: si, chain } = &arm.state else {
+                        return Err(CodecError::Value {
+                            arg: "spec",
+                            message: "joint actions need a joint state".into(),
+                        });
+                    };
+                    let target = Pose {
+                        r: quat_to_matrix(quat_mul(q, rotvec_to_quat(dr))),
+                        p: add3(p, quat_rotate(q, dp)),
+                    };
+                    let joints = chain.ik(&target, at(s, *si)).ok_or_else(|| CodecError::Value {
+                        arg: "unified",
+                        message: format!("unified[{t}]: inverse kinematics found no joint values for this pose (out of reach?)"),
+                    })?;
+                    a[indices[0]..indices[1]].copy_from_slice(&joints);
                 }
             }
             if let Some(g) = &arm.gripper {

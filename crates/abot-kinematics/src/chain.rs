@@ -2,7 +2,10 @@
 
 use crate::error::{Fault, KinError, Result};
 use crate::parallel::map_items;
-use crate::rotation::{add3, orthogonal_quat, quat_canonical, scale3, Mat3, Vec3};
+use crate::rotation::{
+    add3, cross, norm3, orthogonal_quat, quat_canonical, quat_to_rotvec_unit, scale3, sub3, Mat3,
+    Vec3,
+};
 use crate::urdf::{mat_mul, mat_vec, JointKind, Pose, Urdf};
 use std::collections::HashMap;
 
@@ -18,6 +21,8 @@ enum Motion {
 #[derive(Debug, Clone, PartialEq)]
 struct Segment {
     pre: Pose,
+    /// The joint axis in the frame before the joint (`pre.r · axis`).
+    axis: Vec3,
     motion: Motion,
 }
 
@@ -35,6 +40,10 @@ pub struct Chain {
     pub base_link: String,
     /// The tip link's name.
     pub tip_link: String,
+}
+
+fn transpose(m: &Mat3) -> Mat3 {
+    std::array::from_fn(|i| std::array::from_fn(|j| m[j][i]))
 }
 
 fn skew(u: Vec3) -> Mat3 {
@@ -105,7 +114,11 @@ impl Chain {
                     dir: mat_vec(&acc.r, j.axis),
                 },
             };
-            segments.push(Segment { pre: acc, motion });
+            segments.push(Segment {
+                pre: acc,
+                axis: mat_vec(&acc.r, j.axis),
+                motion,
+            });
             joint_names.push(j.name.clone());
             limits.push(j.limit.unwrap_or((f64::NEG_INFINITY, f64::INFINITY)));
             acc = Pose::IDENTITY;
@@ -141,9 +154,15 @@ impl Chain {
     /// Pose of the tip in the base frame for one joint vector (`q.len() == dof`, finite).
     #[must_use]
     pub fn fk_one(&self, q: &[f64]) -> Pose {
+        self.fk_with(q, |_, _, _| {})
+    }
+
+    /// Forward kinematics that also reports each joint's axis and origin in the base frame.
+    fn fk_with(&self, q: &[f64], mut joint: impl FnMut(usize, Vec3, Vec3)) -> Pose {
         let mut r: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
         let mut p: Vec3 = [0.0; 3];
-        for (seg, &qi) in self.segments.iter().zip(q) {
+        for (i, (seg, &qi)) in self.segments.iter().zip(q).enumerate() {
+            joint(i, mat_vec(&r, seg.axis), add3(p, mat_vec(&r, seg.pre.p)));
             let (m, off) = match &seg.motion {
                 Motion::Revolute { a, b } => {
                     let (s, c) = qi.sin_cos();
@@ -161,6 +180,56 @@ impl Chain {
         p = add3(p, mat_vec(&r, self.tip.p));
         r = mat_mul(&r, &self.tip.r);
         Pose { r, p }
+    }
+
+    /// Joint values that put the tip at `target` (base frame), starting from `seed`.
+    ///
+    /// Gauss–Newton steps with the Jacobian's pseudo-inverse: each step is the smallest joint
+    /// change, so from a nearby seed it converges to the nearby solution (for a redundant arm,
+    /// one of many). Returns `None` when it does not reach 1e-10 (m + rad).
+    #[must_use]
+    pub fn ik(&self, target: &Pose, seed: &[f64]) -> Option<Vec<f64>> {
+        let n = self.dof();
+        let mut q = seed.to_vec();
+        let mut axes = vec![([0.0; 3], [0.0; 3]); n];
+        let mut best = f64::INFINITY;
+        for _ in 0..200 {
+            let tip = self.fk_with(&q, |i, a, o| axes[i] = (a, o));
+            let ep = sub3(target.p, tip.p);
+            let rel = mat_mul(&target.r, &transpose(&tip.r));
+            let er = quat_to_rotvec_unit(orthogonal_quat(&rel));
+            let err = norm3(ep) + norm3(er);
+            if err < 1e-13 || (err < 1e-10 && err >= best * 0.5) {
+                return Some(q);
+            }
+            best = best.min(err);
+            let j = nalgebra::DMatrix::from_fn(6, n, |row, col| {
+                let (a, o) = axes[col];
+                let lin = match self.segments[col].motion {
+                    Motion::Revolute { .. } => cross(a, sub3(tip.p, o)),
+                    Motion::Prismatic { .. } => a,
+                };
+                let ang = match self.segments[col].motion {
+                    Motion::Revolute { .. } => a,
+                    Motion::Prismatic { .. } => [0.0; 3],
+                };
+                if row < 3 {
+                    lin[row]
+                } else {
+                    ang[row - 3]
+                }
+            });
+            let e = nalgebra::DVector::from_row_slice(&[ep[0], ep[1], ep[2], er[0], er[1], er[2]]);
+            let dq = j.svd(true, true).solve(&e, 1e-12).ok()?;
+            // Near a singularity the pseudo-inverse step can be huge and jump to another
+            // solution branch: cap it so the search stays by the seed.
+            let step = dq.amax();
+            let shrink = if step > 0.1 { 0.1 / step } else { 1.0 };
+            for (qi, d) in q.iter_mut().zip(dq.iter()) {
+                *qi += shrink * d;
+            }
+        }
+        None
     }
 
     fn map_q(

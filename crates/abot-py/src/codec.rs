@@ -1,4 +1,7 @@
-//! `abot_core.codec`: dual-arm padding, normalisation statistics, normalisation.
+//! `abot_core.codec`: dual-arm padding, normalisation statistics, normalisation, action specs
+//! and the unified space.
+// PyO3 hands extracted arguments (Vec, PathBuf) over by value.
+#![allow(clippy::needless_pass_by_value)]
 
 use crate::array::{fmt_shape, join, output, Input};
 use crate::error::{codec_to_py, AbotError};
@@ -341,7 +344,7 @@ impl ActionSpec {
     }
 }
 
-fn rows<'py>(x: &Input<'py>, dim: usize, what: &str) -> PyResult<usize> {
+fn rows(x: &Input<'_>, dim: usize, what: &str) -> PyResult<usize> {
     match x.shape() {
         [n, d] if *d == dim => Ok(*n),
         s => Err(AbotError::new_err(format!(
