@@ -41,6 +41,8 @@ test-python: $(BUILD)
 
 bench: $(BUILD) ## peer benchmarks (Python) and criterion benches (Rust)
 	$(PY) benches/bench_kinematics.py
+	$(PY) benches/bench_fast.py
+	$(PY) benches/bench_codec.py
 	cargo bench -p abot-kinematics
 
 lint: $(BUILD) ## rustfmt, clippy, ruff, mypy stubtest
@@ -52,11 +54,13 @@ lint: $(BUILD) ## rustfmt, clippy, ruff, mypy stubtest
 FUZZ_SECONDS ?= 60
 # New inputs go to fuzz/work (ignored); the committed corpus seeds the run and is what the tests
 # replay. RUSTC_BOOTSTRAP lets cargo-fuzz's nightly flags through the stable toolchain.
-fuzz: ## fuzz the URDF parser with cargo-fuzz for FUZZ_SECONDS (installs cargo-fuzz)
+fuzz: ## fuzz the URDF parser and FAST decode, FUZZ_SECONDS each (installs cargo-fuzz)
 	command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
-	mkdir -p crates/abot-kinematics/fuzz/work
+	mkdir -p crates/abot-kinematics/fuzz/work crates/abot-codec/fuzz/work
 	cd crates/abot-kinematics/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run urdf_parse \
 	    work corpus/urdf_parse -- -max_total_time=$(FUZZ_SECONDS)
+	cd crates/abot-codec/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run fast_decode \
+	    work corpus/fast_decode -- -max_total_time=$(FUZZ_SECONDS)
 
 clean: ## remove build outputs and the virtual environment
 	cargo clean

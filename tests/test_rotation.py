@@ -321,7 +321,9 @@ def test_quat_to_rotvec_matches_scipy_property(v):
 def test_extreme_matrix_scales_give_the_rotation():
     m = Rotation.from_rotvec(random_rotvecs(100)).as_matrix()
     for scale in [1e-200, 1e160, 1e300]:
-        assert np.abs(R.matrix_to_rotvec(m * scale) - Rotation.from_matrix(m).as_rotvec()).max() <= TOL
+        assert (
+            np.abs(R.matrix_to_rotvec(m * scale) - Rotation.from_matrix(m).as_rotvec()).max() <= TOL
+        )
     assert np.array_equal(R.matrix_to_rotvec(np.eye(3) * 1e300), np.zeros(3))
 
 

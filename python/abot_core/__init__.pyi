@@ -1,4 +1,5 @@
 from abot_core import codec as codec
+from abot_core import fast as fast
 from abot_core import kinematics as kinematics
 from abot_core import rotation as rotation
 
@@ -7,6 +8,7 @@ __all__ = [
     "UrdfError",
     "__version__",
     "codec",
+    "fast",
     "get_parallelism",
     "kinematics",
     "rotation",

@@ -1,9 +1,11 @@
 """The FAST action tokenizer: an orthonormal DCT-II along time, coefficients scaled and rounded
 half to even, one character per coefficient (row-major over (T, D)), and a byte-level BPE.
 
-Token ids equal the reference processor's (physical-intelligence/fast) bit for bit, and
-``save`` / ``load`` use its transformers-4.x file layout, so a tokenizer fitted by either side
-loads in the other. Unlike the reference, a token sequence that does not decode is an error
+Token ids equal the reference processor's (physical-intelligence/fast) bit for bit, except
+where a scaled DCT coefficient is exactly a half-integer (step-like dims such as a 0/1 gripper):
+there scipy's FFT and our matrix DCT can round off to different sides of the tie (< 0.1 % of
+coefficients on such data, none on smooth data). ``save`` / ``load`` use the reference's
+transformers-4.x file layout, so a tokenizer fitted by either side loads in the other. Unlike the reference, a token sequence that does not decode is an error
 (or, with ``strict=False``, a repaired chunk flagged invalid), never a silent all-zero action.
 Chunks are expected normalised to about [−1, 1]; FAST does not normalise.
 """
@@ -24,9 +26,7 @@ class FastTokenizer:
     """A fitted FAST tokenizer. Immutable; safe to share between threads."""
 
     @staticmethod
-    def fit(
-        chunks: npt.ArrayLike, scale: float = 10.0, vocab_size: int = 1024
-    ) -> FastTokenizer:
+    def fit(chunks: npt.ArrayLike, scale: float = 10.0, vocab_size: int = 1024) -> FastTokenizer:
         """Fits ``min_token`` and the BPE to action chunks, as the reference's ``fit``.
 
         Args:

@@ -15,7 +15,6 @@ use serde_json::{Map, Value};
 use std::collections::HashSet;
 use std::fmt;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, Ordering};
 use tokenizers::decoders::DecoderWrapper;
 use tokenizers::models::bpe::{BpeTrainer, BPE};
 use tokenizers::models::{ModelWrapper, TrainerWrapper};
@@ -39,14 +38,13 @@ const MAX_TOKEN_LENGTH: usize = 10_000;
 /// spreading a handful over the pool costs more than it saves.
 const PAR_MIN_CHUNKS: usize = 32;
 
-static POOL_USED: AtomicBool = AtomicBool::new(false);
-
-/// Call in a forked child (torch DataLoader workers). If this process had started rayon's pool,
-/// through this module or through the `tokenizers` crate, its threads do not exist in the child
-/// and waiting on them would hang, so batch work stays on the calling thread from then on.
+/// Call in a forked child, after `abot_kinematics::parallel::after_fork_in_child`: the
+/// `tokenizers` crate keeps its own pool switch, which BPE training follows.
 pub fn after_fork_in_child() {
-    if POOL_USED.load(Ordering::SeqCst) || tokenizers::parallelism::has_parallelism_been_used() {
+    if tokenizers::parallelism::has_parallelism_been_used() {
         abot_kinematics::parallel::set_parallelism(false);
+    }
+    if !abot_kinematics::parallel::parallelism() {
         tokenizers::parallelism::set_parallelism(false);
     }
 }
@@ -69,7 +67,7 @@ fn sync_tokenizers_parallelism() {
 /// `f(i)` for every chunk index, in order; in parallel for large batches.
 fn map_chunks<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
     if n >= PAR_MIN_CHUNKS && abot_kinematics::parallel::parallelism() {
-        POOL_USED.store(true, Ordering::SeqCst);
+        abot_kinematics::parallel::note_pool_used();
         (0..n).into_par_iter().map(&f).collect()
     } else {
         (0..n).map(f).collect()
@@ -81,30 +79,40 @@ fn first_error<T>(results: Vec<Result<T>>) -> Result<Vec<T>> {
     results.into_iter().collect()
 }
 
-/// The orthonormal DCT-II of length `n` as a matrix, `m[k·n + i] = s_k cos(π k (2i + 1) / 2n)`.
+/// The orthonormal DCT of length `n`: a plain f64 cosine matrix `cos[k·n + i] = cos(π k (2i + 1)
+/// / 2n)` and scipy's normalisation.
 ///
-/// A plain f64 matrix product reproduces scipy's rounded coefficients (facts.md § 3); at T ≤ a
-/// few hundred it is also faster than an FFT for the chunk sizes in use.
+/// The forward scaling follows scipy (pocketfft) operation for operation: every coefficient is
+/// multiplied by √(2/n) after the sum, and X₀ once more by √2·½. With those two roundings X₀ is
+/// bit-identical to scipy's whenever the plain sum is exact, which matters because step-like
+/// dims (grippers at exactly ±1, constants) put X₀·scale exactly on a half-integer when n is a
+/// power of 4, and a last-bit difference there flips round-half-to-even. Folding √(1/n) into
+/// the matrix instead (the textbook form) disagrees with scipy on such ties. For k > 0 the sum
+/// itself differs from scipy's FFT in the last bit, which matters only at exact ties
+/// (tests/test_fast.py measures where).
 struct Dct {
     n: usize,
-    m: Vec<f64>,
+    cos: Vec<f64>,
+    /// √(2/n), scipy's orthonormal factor for every k (X₀ additionally gets √2·½).
+    ortho: f64,
 }
 
 impl Dct {
     fn new(n: usize) -> Self {
-        let mut m = vec![0.0; n * n];
-        let s0 = (1.0 / n as f64).sqrt();
-        let sk = (2.0 / n as f64).sqrt();
+        let mut cos = vec![0.0; n * n];
         let period = 4 * n;
         for k in 0..n {
-            let s = if k == 0 { s0 } else { sk };
             for i in 0..n {
                 // Reducing the integer angle first keeps every cosine argument in [0, 2π).
                 let a = (k * (2 * i + 1)) % period;
-                m[k * n + i] = s * (std::f64::consts::PI * a as f64 / (2 * n) as f64).cos();
+                cos[k * n + i] = (std::f64::consts::PI * a as f64 / (2 * n) as f64).cos();
             }
         }
-        Self { n, m }
+        Self {
+            n,
+            cos,
+            ortho: (2.0 / n as f64).sqrt(),
+        }
     }
 
     /// `out (T, D) = DCT-II of x (T, D)` along T.
@@ -113,21 +121,28 @@ impl Dct {
         for k in 0..self.n {
             let row = &mut out[k * d..(k + 1) * d];
             for i in 0..self.n {
-                let c = self.m[k * self.n + i];
+                let c = self.cos[k * self.n + i];
                 for (o, &v) in row.iter_mut().zip(&x[i * d..(i + 1) * d]) {
                     *o += c * v;
                 }
             }
         }
+        for o in out.iter_mut() {
+            *o *= self.ortho;
+        }
+        for o in &mut out[..d] {
+            *o *= std::f64::consts::SQRT_2 * 0.5;
+        }
     }
 
     /// `out (T, D) = DCT-III (the inverse) of c (T, D)` along T.
     fn inverse(&self, c: &[f64], d: usize, out: &mut [f64]) {
+        let s0 = (1.0 / self.n as f64).sqrt();
         out.fill(0.0);
         for i in 0..self.n {
             let row = &mut out[i * d..(i + 1) * d];
             for k in 0..self.n {
-                let w = self.m[k * self.n + i];
+                let w = self.cos[k * self.n + i] * if k == 0 { s0 } else { self.ortho };
                 for (o, &v) in row.iter_mut().zip(&c[k * d..(k + 1) * d]) {
                     *o += w * v;
                 }
@@ -208,7 +223,7 @@ fn chunk_width(arg: &'static str, t: usize, d: usize) -> Result<usize> {
 /// The number of chunks in `len` values of chunks (T, D).
 fn check_dims(arg: &'static str, len: usize, t: usize, d: usize) -> Result<usize> {
     let width = chunk_width(arg, t, d)?;
-    if len % width != 0 {
+    if !len.is_multiple_of(width) {
         return Err(CodecError::Shape {
             arg,
             message: format!("{len} values do not split into chunks of T·D = {t}·{d}"),
@@ -486,24 +501,34 @@ impl FastTokenizer {
     }
 
     fn unspellable(&self, chunk: usize, d: usize, coeffs: &[i64]) -> CodecError {
-        let top = self.vocab_size as i64;
-        let detail = coeffs
-            .iter()
-            .position(|&v| v - self.min_token > top)
-            .map_or_else(String::new, |j| {
+        let chars = byte_level_chars();
+        let vocab = self.bpe.get_vocab(false);
+        let known = |b: &u8| vocab.contains_key(chars[usize::from(*b)].encode_utf8(&mut [0; 4]));
+        let first = text(coeffs, self.min_token).ok().and_then(|s| {
+            s.chars().enumerate().find_map(|(j, ch)| {
+                let mut buf = [0; 4];
+                let bytes = ch.encode_utf8(&mut buf).as_bytes();
+                (!bytes.iter().all(known)).then_some((j, ch))
+            })
+        });
+        let what = first.map_or_else(
+            || "some rounded coefficients contain".to_owned(),
+            |(j, ch)| {
                 format!(
-                    " (the first beyond min_token + vocab_size = {} is element ({}, {}) = {})",
-                    self.min_token + top,
+                    "rounded coefficient ({}, {}) = {} (character U+{:04X}) contains",
                     j / d,
                     j % d,
-                    coeffs[j]
+                    coeffs[j],
+                    u32::from(ch)
                 )
-            });
+            },
+        );
         CodecError::Value {
             arg: "chunks",
             message: format!(
-                "chunk {chunk}: the vocabulary cannot spell some rounded coefficients (their \
-                 bytes never occurred at fit){detail}; clip or renormalise the actions, or refit"
+                "chunk {chunk}: {what} a byte that the BPE never saw at fit, so it cannot be \
+                 encoded (the reference drops such bytes silently and its tokens no longer \
+                 decode); clip or renormalise the actions, or refit on data covering this range"
             ),
         }
     }

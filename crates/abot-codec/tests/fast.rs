@@ -107,7 +107,7 @@ fn assert_within_quantisation(x: &[f64], y: &[f64], t: usize, d: usize, scale: f
 #[test]
 fn fit_records_its_parameters() {
     let tok = &*WIDE;
-    assert_eq!(tok.scale(), WIDE_SCALE);
+    assert_eq!(tok.scale().to_bits(), WIDE_SCALE.to_bits());
     assert_eq!(tok.vocab_size(), DEFAULT_VOCAB_SIZE);
     assert_eq!(tok.time_horizon(), Some(T));
     assert_eq!(tok.action_dim(), Some(D));

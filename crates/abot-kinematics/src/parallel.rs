@@ -23,6 +23,12 @@ pub fn parallelism() -> bool {
     ENABLED.load(Ordering::SeqCst)
 }
 
+/// Records that rayon's pool has been started (by this crate or a caller using the same switch),
+/// so that [`after_fork_in_child`] knows the child must not wait on it.
+pub fn note_pool_used() {
+    POOL_USED.store(true, Ordering::SeqCst);
+}
+
 /// Call in a forked child. If the parent had started rayon's pool, its threads do not exist in
 /// the child and waiting on them would hang forever, so the child runs everything on its own
 /// thread from then on (torch DataLoader workers are such children).
@@ -53,7 +59,7 @@ where
         Ok(())
     };
     if n >= 2 * CHUNK && parallelism() {
-        POOL_USED.store(true, Ordering::SeqCst);
+        note_pool_used();
         out.par_chunks_mut(CHUNK * width)
             .enumerate()
             .map(|(c, chunk)| run(c * CHUNK, chunk))

@@ -2,7 +2,7 @@
 
 use crate::array::{fmt_shape, output, Input};
 use crate::error::{codec_to_py, type_error, AbotError};
-use abot_codec::fast::{self, FastTokenizer as CoreFast, MAX_VOCAB_SIZE};
+use abot_codec::fast::{FastTokenizer as CoreFast, MAX_VOCAB_SIZE};
 use abot_codec::CodecError;
 use numpy::IntoPyArray;
 use pyo3::prelude::*;
@@ -233,14 +233,7 @@ impl FastTokenizer {
     }
 }
 
-/// Registered with os.register_at_fork by abot_core.fast.
-#[pyfunction]
-fn _after_fork_in_child() {
-    fast::after_fork_in_child();
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<FastTokenizer>()?;
-    m.add_function(wrap_pyfunction!(_after_fork_in_child, m)?)?;
     Ok(())
 }

@@ -1,0 +1,103 @@
+"""Peer benchmark: abot_core.fast.FastTokenizer against the reference FAST processor
+re-implemented in tests/fast_reference.py (scipy DCT + the tokenizers package), in one process
+on the same chunks. Prints a markdown table with ms per chunk and the speed-up.
+
+    .venv/bin/python benches/bench_fast.py [--n 2000] [--fit-n 5000] [--repeat 3]
+
+Times are the best of ``--repeat`` runs over a batch of ``--n`` chunks. "1 thread" rows run
+abot_core with parallelism off; the reference is single-threaded Python apart from the BPE
+training inside tokenizers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
+from fast_reference import ReferenceFast, synthetic_chunks  # noqa: E402
+
+import abot_core  # noqa: E402
+from abot_core.fast import FastTokenizer  # noqa: E402
+
+
+def best(fn: Callable[[], object], repeat: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def row(name: str, ours: float, ours1: float, ref: float, per: int) -> str:
+    ms = 1e3 / per
+    return (
+        f"| {name} | {ours * ms:.4f} | {ours1 * ms:.4f} | {ref * ms:.4f} "
+        f"| {ref / ours:.1f}× | {ref / ours1:.1f}× |"
+    )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--n", type=int, default=2000)
+    p.add_argument("--fit-n", type=int, default=5000)
+    p.add_argument("--repeat", type=int, default=3)
+    args = p.parse_args()
+
+    lines = [
+        "| operation | ours (ms/chunk) | ours, 1 thread | reference | speed-up | 1 thread |",
+        "|---|---|---|---|---|---|",
+    ]
+    for t, d in [(50, 14), (16, 14)]:
+        chunks = synthetic_chunks(args.n, t, d, seed=1)
+        ours, ref = FastTokenizer.fit(chunks), ReferenceFast.fit(chunks)
+        ids = ours.encode(chunks)
+        assert ids == ref.encode(chunks)
+
+        def timed(fn: Callable[[], object]) -> tuple[float, float]:
+            fast = best(fn, args.repeat)
+            abot_core.set_parallelism(False)
+            try:
+                return fast, best(fn, args.repeat)
+            finally:
+                abot_core.set_parallelism(True)
+
+        enc, enc1 = timed(lambda c=chunks, o=ours: o.encode(c))
+        ref_enc = best(lambda c=chunks, r=ref: r.encode(c), args.repeat)
+        lines.append(row(f"encode {t}×{d}", enc, enc1, ref_enc, args.n))
+        dec, dec1 = timed(lambda i=ids, o=ours, t=t, d=d: o.decode(i, t, d))
+        ref_dec = best(lambda i=ids, r=ref, t=t, d=d: r.decode(i, t, d), args.repeat)
+        lines.append(row(f"decode {t}×{d}", dec, dec1, ref_dec, args.n))
+
+    fit_chunks = synthetic_chunks(args.fit_n, 50, 14, seed=2)
+    fit_repeat = max(1, args.repeat - 1)
+    fit = best(lambda: FastTokenizer.fit(fit_chunks), fit_repeat)
+    abot_core.set_parallelism(False)
+    try:
+        fit1 = best(lambda: FastTokenizer.fit(fit_chunks), fit_repeat)
+    finally:
+        abot_core.set_parallelism(True)
+    ref_fit = best(lambda: ReferenceFast.fit(fit_chunks), fit_repeat)
+    lines.append(
+        f"| fit {args.fit_n} × (50×14) (s total) | {fit:.2f} s | {fit1:.2f} s | {ref_fit:.2f} s "
+        f"| {ref_fit / fit:.1f}× | {ref_fit / fit1:.1f}× |"
+    )
+
+    print(
+        f"FAST tokenizer, batch of {args.n} chunks, best of {args.repeat}; "
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+        f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}\n"
+    )
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
