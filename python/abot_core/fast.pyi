@@ -5,8 +5,9 @@ Token ids equal the reference processor's (physical-intelligence/fast) bit for b
 where a scaled DCT coefficient is exactly a half-integer (step-like dims such as a 0/1 gripper):
 there scipy's FFT and our matrix DCT can round off to different sides of the tie (< 0.1 % of
 coefficients on such data, none on smooth data). ``save`` / ``load`` use the reference's
-transformers-4.x file layout, so a tokenizer fitted by either side loads in the other. Unlike the reference, a token sequence that does not decode is an error
-(or, with ``strict=False``, a repaired chunk flagged invalid), never a silent all-zero action.
+transformers-4.x file layout, so a tokenizer fitted by either side loads in the other. Unlike
+the reference, a token sequence that does not decode is an error (or, with ``strict=False``, a
+repaired chunk flagged invalid), never a silent all-zero action.
 Chunks are expected normalised to about [−1, 1]; FAST does not normalise.
 """
 
