@@ -9,10 +9,9 @@ exact quantiles over the pooled array) and to_unified over a 1,000-step quaterni
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from scipy.spatial.transform import Rotation
+from timing import best
 
 from abot_core.codec import ActionSpec, NormStats, to_unified
 
@@ -33,15 +32,6 @@ SPEC = {
         }
     ],
 }
-
-
-def best(fn, repeat):
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def scipy_to_unified(a, s):

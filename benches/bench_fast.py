@@ -15,26 +15,16 @@ import argparse
 import os
 import platform
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from fast_reference import ReferenceFast, synthetic_chunks  # noqa: E402
+from timing import best  # noqa: E402
 
 import abot_core  # noqa: E402
 from abot_core.fast import FastTokenizer  # noqa: E402
-
-
-def best(fn: Callable[[], object], repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def row(name: str, ours: float, ours1: float, ref: float, per: int) -> str:

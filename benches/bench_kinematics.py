@@ -11,26 +11,16 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import time
 from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from timing import best
 
 import abot_core
 from abot.robots import ARMS, arm_urdf
 from abot_core import rotation as R
 from abot_core.kinematics import Chain, delta_eef
-
-
-def best(fn: Callable[[], object], repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def numpy_quat_to_rotvec(q: np.ndarray) -> np.ndarray:

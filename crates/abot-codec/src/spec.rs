@@ -228,6 +228,31 @@ fn repr_of(arm: usize, part: &str, repr: Option<&String>, slice: Slice) -> Resul
     Ok(repr)
 }
 
+/// Claims an action's position (3 values) and optional rotation slices; returns the rotation
+/// with its representation.
+fn claim_pose(
+    act: &mut [Option<String>],
+    k: usize,
+    position: Slice,
+    rotation: Option<Slice>,
+    repr: Option<&String>,
+) -> Result<Option<(Slice, Repr)>> {
+    claim(
+        act,
+        "action",
+        position,
+        format!("arms[{k}].action.position"),
+    )?;
+    if position[1] - position[0] != 3 {
+        return Err(bad(format!(
+            "arms[{k}].action.position needs 3 values, got {position:?}"
+        )));
+    }
+    let Some(r) = rotation else { return Ok(None) };
+    claim(act, "action", r, format!("arms[{k}].action.rotation"))?;
+    Ok(Some((r, repr_of(k, "action", repr, r)?)))
+}
+
 /// Marks `slice` of the `what` vector as used by `name`, refusing overlaps and indices beyond
 /// the vector.
 #[allow(clippy::needless_pass_by_value)] // every caller builds the name just for this call
@@ -325,24 +350,7 @@ impl ActionSpec {
                     rotation,
                     repr,
                 } => {
-                    claim(
-                        &mut act,
-                        "action",
-                        *position,
-                        format!("arms[{k}].action.position"),
-                    )?;
-                    if position[1] - position[0] != 3 {
-                        return Err(bad(format!(
-                            "arms[{k}].action.position needs 3 values, got {position:?}"
-                        )));
-                    }
-                    let rotation = match rotation {
-                        Some(r) => {
-                            claim(&mut act, "action", *r, format!("arms[{k}].action.rotation"))?;
-                            Some((*r, repr_of(k, "action", repr.as_ref(), *r)?))
-                        }
-                        None => None,
-                    };
+                    let rotation = claim_pose(&mut act, k, *position, *rotation, repr.as_ref())?;
                     ResolvedAction::Absolute {
                         position: *position,
                         rotation,
@@ -355,29 +363,12 @@ impl ActionSpec {
                     repr,
                     position_scale,
                 } => {
-                    claim(
-                        &mut act,
-                        "action",
-                        *position,
-                        format!("arms[{k}].action.position"),
-                    )?;
-                    if position[1] - position[0] != 3 {
-                        return Err(bad(format!(
-                            "arms[{k}].action.position needs 3 values, got {position:?}"
-                        )));
-                    }
                     if !(position_scale.is_finite() && *position_scale > 0.0) {
                         return Err(bad(format!("arms[{k}].action.position_scale must be positive, got {position_scale}")));
                     }
                     let frame = Frame::parse("frame", frame)
                         .map_err(|e| bad(format!("arms[{k}].action.{e}")))?;
-                    let rotation = match rotation {
-                        Some(r) => {
-                            claim(&mut act, "action", *r, format!("arms[{k}].action.rotation"))?;
-                            Some((*r, repr_of(k, "action", repr.as_ref(), *r)?))
-                        }
-                        None => None,
-                    };
+                    let rotation = claim_pose(&mut act, k, *position, *rotation, repr.as_ref())?;
                     ResolvedAction::Delta {
                         frame,
                         position: *position,
