@@ -47,6 +47,17 @@ where
     E: Send,
     F: Fn(usize, &mut [f64]) -> Result<(), E> + Sync,
 {
+    map_chunked(n, width, CHUNK, f)
+}
+
+/// [`map_items`] with `chunk` items per rayon task (costlier items want smaller chunks); runs
+/// on the caller's thread below two chunks.
+pub fn map_chunked<E, F>(n: usize, width: usize, chunk: usize, f: F) -> Result<Vec<f64>, (usize, E)>
+where
+    E: Send,
+    F: Fn(usize, &mut [f64]) -> Result<(), E> + Sync,
+{
+    let chunk = chunk.max(1);
     // `vec!` of zeros is a calloc: large buffers come from the OS already zeroed, no memset.
     let mut out = vec![0.0; n * width];
     if width == 0 || n == 0 {
@@ -58,11 +69,11 @@ where
         }
         Ok(())
     };
-    if n >= 2 * CHUNK && parallelism() {
+    if n >= 2 * chunk && parallelism() {
         note_pool_used();
-        out.par_chunks_mut(CHUNK * width)
+        out.par_chunks_mut(chunk * width)
             .enumerate()
-            .map(|(c, chunk)| run(c * CHUNK, chunk))
+            .map(|(c, part)| run(c * chunk, part))
             .reduce(
                 || Ok(()),
                 |a, b| match (a, b) {
