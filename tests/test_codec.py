@@ -217,3 +217,19 @@ def test_corrupt_statistics_files(tmp_path):
     sk["abot_sketch"]["dims"][0]["sketch"]["counts"] = [12, [[99999, 1]]]
     with pytest.raises(ValueError, match="abot_sketch"):
         NormStats.from_dict(sk)
+
+
+def test_pickling_for_spawned_workers():
+    import pickle
+
+    x = rng.normal(size=(1_000, 3))
+    s = NormStats(3, quantiles=(0.01, 0.5, 0.99)).update(x)
+    back = pickle.loads(pickle.dumps(s))
+    assert back.to_dict() == s.to_dict() and back.quantiles == s.quantiles
+    more = rng.normal(size=(100, 3))
+    assert (
+        back.update(more).to_dict()
+        == s.merge(NormStats(3, (0.01, 0.5, 0.99)).update(more)).to_dict()
+    )
+    frozen = NormStats.from_dict(s.to_dict(), quantiles=(0.01, 0.5, 0.99))
+    assert pickle.loads(pickle.dumps(frozen)).to_dict() == frozen.to_dict()

@@ -339,7 +339,7 @@ def test_bad_files(tmp_path: Path):
         FastTokenizer.load(tmp_path / "missing")
     tok.save(tmp_path)
     (tmp_path / "tokenizer.json").write_text("{]")
-    with pytest.raises(abot_core.AbotError, match=r"tokenizer\.json: not a valid tokenizers file"):
+    with pytest.raises(abot_core.AbotError, match=r"tokenizer\.json: not JSON"):
         FastTokenizer.load(tmp_path)
     (tmp_path / "tokenizer.json").unlink()
     with pytest.raises(ValueError, match=r"tokenizer\.json"):
@@ -358,6 +358,37 @@ def test_bad_files(tmp_path: Path):
         FastTokenizer.load(tmp_path)
     with pytest.raises(TypeError, match="directory: expected a path"):
         tok.save(3)  # type: ignore[arg-type]
+
+    def edited_tokenizer(edit) -> Path:
+        tok.save(tmp_path)
+        path = tmp_path / "tokenizer.json"
+        data = json.loads(path.read_text())
+        edit(data)
+        path.write_text(json.dumps(data))
+        return tmp_path
+
+    normalizer = {"type": "Replace", "pattern": {"String": " "}, "content": "!"}
+    with pytest.raises(ValueError, match=r"tokenizer\.json: has a normalizer"):
+        FastTokenizer.load(edited_tokenizer(lambda d: d.update(normalizer=normalizer)))
+    with pytest.raises(ValueError, match=r"tokenizer\.json: model\.dropout is set"):
+        FastTokenizer.load(edited_tokenizer(lambda d: d["model"].update(dropout=0.9)))
+
+    def sparse(d):
+        vocab = d["model"]["vocab"]
+        vocab[max(vocab, key=vocab.get)] = 4_000_000_000
+
+    with pytest.raises(ValueError, match="vocabulary ids are not 0"):
+        FastTokenizer.load(edited_tokenizer(sparse))
+    tok.save(tmp_path)
+    good = json.loads(config.read_text())
+    for key, value, words in [
+        ("min_token", 2**63 - 1, "magnitude <= 2"),
+        ("vocab_size", 10**15, "vocab_size"),
+    ]:
+        config.write_text(json.dumps({**good, key: value}))
+        with pytest.raises(ValueError, match=words):
+            FastTokenizer.load(tmp_path)
+    config.write_text(json.dumps(good))
     blocker = tmp_path / "file"
     blocker.write_text("")
     with pytest.raises(ValueError, match="file"):
@@ -374,14 +405,24 @@ def test_properties_and_repr():
         tok.scale = 3.0  # type: ignore[misc]
 
 
+def test_huge_shapes_are_errors_not_allocations():
+    tok = FastTokenizer.fit(synthetic_chunks(30, 10, 7, seed=8))
+    for t, d in [(10**5, 1), (2**32 + 1, 1), (1, 2**40), (1, 2**61)]:
+        with pytest.raises(ValueError, match="beyond this tokenizer's limits"):
+            tok.decode([[1]], t, d)
+    with pytest.raises(ValueError, match="beyond this tokenizer's limits"):
+        tok.encode(np.zeros((1, 100_000, 1)))
+
+
 def test_parallel_and_serial_agree():
     chunks = synthetic_chunks(400, 16, 14, seed=10)
     tok = FastTokenizer.fit(chunks)
     ids = tok.encode(chunks)
+    parallel = tok.decode(ids, 16, 14)  # 400 chunks: above the parallel threshold
     abot_core.set_parallelism(False)
     try:
         assert tok.encode(chunks) == ids
-        np.testing.assert_array_equal(tok.decode(ids, 16, 14), tok.decode(ids, 16, 14))
+        np.testing.assert_array_equal(tok.decode(ids, 16, 14), parallel)
         serial = FastTokenizer.fit(chunks)
     finally:
         abot_core.set_parallelism(True)

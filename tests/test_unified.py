@@ -297,3 +297,10 @@ def test_conversion_errors(tmp_path):
     (tmp_path / "spec.yaml").write_text("action_dim: 7")
     with pytest.raises(ValueError, match=r"expected a \.toml or \.json file"):
         ActionSpec.load(tmp_path / "spec.yaml")
+
+
+def test_spec_pickles():
+    import pickle
+
+    spec = ActionSpec.from_toml(LIBERO)
+    assert pickle.loads(pickle.dumps(spec)).to_dict() == spec.to_dict()

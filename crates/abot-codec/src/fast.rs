@@ -31,6 +31,10 @@ pub const DEFAULT_VOCAB_SIZE: usize = 1024;
 /// Largest `vocab_size` accepted by [`FastTokenizer::fit`]: the code points `0..=vocab_size`
 /// must all be Unicode scalars, and the surrogates start at U+D800.
 pub const MAX_VOCAB_SIZE: usize = 0xD7FF;
+/// The longest chunk (time steps) accepted.
+pub const MAX_TIME_HORIZON: usize = 4096;
+/// The most values (T·D) in one chunk.
+pub const MAX_CHUNK_VALUES: usize = 1 << 20;
 
 /// The reference trains with a "large" limit; the value only has to exceed any real token.
 const MAX_TOKEN_LENGTH: usize = 10_000;
@@ -214,10 +218,17 @@ fn chunk_width(arg: &'static str, t: usize, d: usize) -> Result<usize> {
             ),
         });
     }
-    t.checked_mul(d).ok_or_else(|| CodecError::Shape {
-        arg,
-        message: format!("T·D = {t}·{d} overflows"),
-    })
+    // The DCT matrix holds T² values and a chunk T·D: bound both so a wrong argument is an
+    // error, not an attempt to allocate terabytes. Action chunks are tens to hundreds of steps.
+    if t > MAX_TIME_HORIZON || t.saturating_mul(d) > MAX_CHUNK_VALUES {
+        return Err(CodecError::Shape {
+            arg,
+            message: format!(
+                "T = {t}, D = {d} is beyond this tokenizer's limits (T <= {MAX_TIME_HORIZON}, T·D <= {MAX_CHUNK_VALUES})"
+            ),
+        });
+    }
+    Ok(t * d)
 }
 
 /// The number of chunks in `len` values of chunks (T, D).
@@ -596,14 +607,21 @@ impl FastTokenizer {
             .get("vocab_size")
             .and_then(as_integer)
             .and_then(|v| usize::try_from(v).ok())
-            .filter(|&v| v > 0)
+            .filter(|&v| v > 0 && v <= MAX_VOCAB_SIZE)
             .ok_or_else(|| {
-                field_err("missing or invalid \"vocab_size\" (a positive integer)".into())
+                field_err(format!(
+                    "missing or invalid \"vocab_size\" (an integer in 1..={MAX_VOCAB_SIZE})"
+                ))
             })?;
         let min_token = config
             .get("min_token")
             .and_then(as_integer)
-            .ok_or_else(|| field_err("missing or invalid \"min_token\" (an integer)".into()))?;
+            .filter(|v| v.unsigned_abs() <= 1 << 53)
+            .ok_or_else(|| {
+                field_err(
+                    "missing or invalid \"min_token\" (an integer of magnitude <= 2^53)".into(),
+                )
+            })?;
         let dim = |key: &str| -> Result<Option<usize>> {
             match config.get(key) {
                 None | Some(Value::Null) => Ok(None),
@@ -626,18 +644,7 @@ impl FastTokenizer {
             tok_dir = dir.join("bpe_tokenizer");
         }
         let tok_path = tok_dir.join("tokenizer.json");
-        let bytes = std::fs::read(&tok_path).map_err(|e| CodecError::File {
-            path: tok_path.display().to_string(),
-            message: e.to_string(),
-        })?;
-        let bpe = Tokenizer::from_bytes(&bytes).map_err(|e| CodecError::File {
-            path: tok_path.display().to_string(),
-            message: format!("not a valid tokenizers file: {e}"),
-        })?;
-        check_byte_level(&bpe).map_err(|message| CodecError::File {
-            path: tok_path.display().to_string(),
-            message,
-        })?;
+        let bpe = read_bpe(&tok_path)?;
         for name in ["tokenizer_config.json", "special_tokens_map.json"] {
             let p = tok_dir.join(name);
             if p.exists() {
@@ -733,6 +740,35 @@ fn read_object(path: &Path) -> Result<Map<String, Value>> {
     }
 }
 
+/// Settings of a tokenizer.json that would change the ids without changing the types checked
+/// in [`check_byte_level`]: FAST's BPE has none of them.
+fn check_plain_bpe(json: &Value) -> std::result::Result<(), String> {
+    let set = |v: Option<&Value>| v.is_some_and(|v| !v.is_null() && v != &Value::Bool(false));
+    if set(json.get("normalizer")) {
+        return Err("has a normalizer; FAST's BPE has none".into());
+    }
+    if json
+        .get("added_tokens")
+        .and_then(Value::as_array)
+        .is_some_and(|a| !a.is_empty())
+    {
+        return Err("has added tokens; FAST adds none".into());
+    }
+    let model = json.get("model");
+    for key in [
+        "dropout",
+        "unk_token",
+        "byte_fallback",
+        "continuing_subword_prefix",
+        "end_of_word_suffix",
+    ] {
+        if set(model.and_then(|m| m.get(key))) {
+            return Err(format!("model.{key} is set; FAST's BPE leaves it unset"));
+        }
+    }
+    Ok(())
+}
+
 fn check_byte_level(bpe: &Tokenizer) -> std::result::Result<(), String> {
     if !matches!(bpe.get_model(), ModelWrapper::BPE(_)) {
         return Err("expected a BPE model, as FAST uses".into());
@@ -811,6 +847,47 @@ fn bad_code_point(chunk: usize, j: usize, d: usize, v: i64) -> CodecError {
             j % d
         ),
     }
+}
+
+/// Reads and checks a FAST tokenizer.json: byte-level BPE without the settings FAST never uses,
+/// ids dense from 0.
+fn read_bpe(tok_path: &Path) -> Result<Tokenizer> {
+    let bytes = std::fs::read(tok_path).map_err(|e| CodecError::File {
+        path: tok_path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let json: Value = serde_json::from_slice(&bytes).map_err(|e| CodecError::File {
+        path: tok_path.display().to_string(),
+        message: format!("not JSON: {e}"),
+    })?;
+    check_plain_bpe(&json).map_err(|message| CodecError::File {
+        path: tok_path.display().to_string(),
+        message,
+    })?;
+    let bpe = Tokenizer::from_bytes(&bytes).map_err(|e| CodecError::File {
+        path: tok_path.display().to_string(),
+        message: format!("not a valid tokenizers file: {e}"),
+    })?;
+    check_byte_level(&bpe).map_err(|message| CodecError::File {
+        path: tok_path.display().to_string(),
+        message,
+    })?;
+    // Ids must be 0..n without gaps: the decoding table is indexed by them.
+    let vocab = bpe.get_vocab(true);
+    let dense = vocab
+        .values()
+        .max()
+        .is_none_or(|&m| m as usize + 1 == vocab.len());
+    if !dense {
+        return Err(CodecError::File {
+            path: tok_path.display().to_string(),
+            message: format!(
+                "vocabulary ids are not 0..{} without gaps or duplicates",
+                vocab.len()
+            ),
+        });
+    }
+    Ok(bpe)
 }
 
 #[cfg(test)]

@@ -308,6 +308,13 @@ impl NormStats {
         self.dims.len()
     }
 
+    /// Whether these statistics can still be updated and merged (false when they were read
+    /// back without their quantile sketch).
+    #[must_use]
+    pub fn mergeable(&self) -> bool {
+        self.frozen.is_none()
+    }
+
     /// The quantile levels reported.
     #[must_use]
     pub fn levels(&self) -> &[f64] {

@@ -14,6 +14,9 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use std::path::PathBuf;
 
+/// What `__reduce__` returns: a constructor and its arguments.
+type Reduced<'py, A> = (Bound<'py, PyAny>, A);
+
 fn mask_values(mask: Option<&Bound<'_, PyAny>>) -> PyResult<Option<(Vec<bool>, Vec<usize>)>> {
     let Some(m) = mask else { return Ok(None) };
     if m.is_none() {
@@ -142,6 +145,24 @@ impl NormStats {
             self.inner.dim(),
             self.inner.count()
         )
+    }
+
+    /// Pickling (spawned DataLoader workers): the JSON state, sketch included when there is one.
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<Reduced<'py, (String, Vec<f64>)>> {
+        let me = slf.borrow();
+        let text = me
+            .inner
+            .to_json_string(me.inner.mergeable())
+            .map_err(codec_to_py)?;
+        let levels = me.inner.levels().to_vec();
+        Ok((slf.get_type().getattr("_from_json")?, (text, levels)))
+    }
+
+    #[staticmethod]
+    fn _from_json(text: &str, quantiles: Vec<f64>) -> PyResult<Self> {
+        Ok(Self {
+            inner: CoreStats::from_json_str(text, &quantiles, "<pickle>").map_err(codec_to_py)?,
+        })
     }
 }
 
@@ -341,6 +362,12 @@ impl ActionSpec {
     #[getter]
     fn mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyAny> {
         numpy::PyArray1::from_slice(py, &abot_codec::unified::mask(&self.inner)).into_any()
+    }
+
+    /// Pickling (spawned DataLoader workers): the spec's JSON, validated again on load.
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<Reduced<'py, (String,)>> {
+        let text = slf.borrow().to_json()?;
+        Ok((slf.get_type().getattr("from_json")?, (text,)))
     }
 }
 
