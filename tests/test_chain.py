@@ -9,36 +9,15 @@ import subprocess
 import sys
 
 import numpy as np
-import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation
 
+from abot.demo import pinocchio_poses
 from abot.robots import ARMS, arm_urdf, robots_dir
 from abot_core.kinematics import Chain
 
 N = 10_000
 rng = np.random.default_rng(3)
-
-
-def pin_poses(urdf: str, chain: Chain, q: np.ndarray, tip_frame: str | None = None):
-    """Tip poses relative to the chain's base from Pinocchio (positions, matrices)."""
-    model = pin.buildModelFromUrdf(urdf)
-    data = model.createData()
-    tip = tip_frame or chain.tip_link
-    assert model.existFrame(tip) and model.existFrame(chain.base_link)
-    fid = model.getFrameId(tip)
-    bid = model.getFrameId(chain.base_link)
-    # Continuous joints have nq = 2 (cos, sin) in Pinocchio: build q through integrate().
-    idx_v = [model.joints[model.getJointId(n)].idx_v for n in chain.joint_names]
-    assert len(set(idx_v)) == chain.dof
-    pos, rot = np.empty((len(q), 3)), np.empty((len(q), 3, 3))
-    v = np.zeros(model.nv)
-    for i, qi in enumerate(q):
-        v[idx_v] = qi
-        pin.framesForwardKinematics(model, data, pin.integrate(model, pin.neutral(model), v))
-        m = data.oMf[bid].inverse() * data.oMf[fid]
-        pos[i], rot[i] = m.translation, m.rotation
-    return pos, rot
 
 
 def random_q(chain: Chain, n: int) -> np.ndarray:
@@ -66,7 +45,7 @@ def test_fk_matches_pinocchio(arm):
     urdf = str(arm_urdf(arm))
     chain = Chain.from_urdf(urdf, spec.base_link, spec.tip_link)
     q = random_q(chain, N)
-    assert_close(chain, q, *pin_poses(urdf, chain, q))
+    assert_close(chain, q, *pinocchio_poses(urdf, chain, q))
 
 
 def test_kinova_continuous_joints_take_one_angle():
@@ -86,7 +65,7 @@ def test_prismatic_joint_and_base_not_at_root():
     chain = Chain.from_urdf(urdf, "panda_link2", "panda_leftfinger")
     assert chain.joint_names == [f"panda_joint{i}" for i in range(3, 8)] + ["panda_finger_joint1"]
     q = random_q(chain, 2_000)
-    assert_close(chain, q, *pin_poses(urdf, chain, q))
+    assert_close(chain, q, *pinocchio_poses(urdf, chain, q))
 
 
 def test_tcp_offset_matches_the_urdf_tcp_frame():
@@ -94,7 +73,7 @@ def test_tcp_offset_matches_the_urdf_tcp_frame():
     # panda.urdf places panda_hand_tcp 0.1034 m along z of panda_hand.
     chain = Chain.from_urdf(urdf, "panda_link0", "panda_hand", tcp=([0, 0, 0.1034], [0, 0, 0]))
     q = random_q(chain, 2_000)
-    assert_close(chain, q, *pin_poses(urdf, chain, q, tip_frame="panda_hand_tcp"))
+    assert_close(chain, q, *pinocchio_poses(urdf, chain, q, tip_frame="panda_hand_tcp"))
     # A rotated tcp: compare with composing the offset by hand.
     rpy = np.array([0.1, -0.4, 1.3])
     rot_chain = Chain.from_urdf(urdf, "panda_link0", "panda_hand", tcp=([0.01, 0.02, 0.1], rpy))

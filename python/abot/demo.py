@@ -27,15 +27,32 @@ def smooth_trajectory(chain: Chain, steps: int, seed: int) -> np.ndarray:
     return mid + half * wave
 
 
-def pinocchio_poses(urdf: str, chain: Chain, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tip positions (T, 3) and rotation matrices (T, 3, 3) from Pinocchio."""
+def pinocchio_poses(
+    urdf: str, chain: Chain, q: np.ndarray, tip_frame: str | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Tip positions (T, 3) and rotation matrices (T, 3, 3) relative to the chain's base link,
+    computed by Pinocchio for joint vectors ``q`` (T, dof) in the chain's joint order.
+
+    Args:
+        tip_frame: a Pinocchio frame to use instead of the chain's tip link.
+
+    Raises:
+        ValueError: a frame or joint the Pinocchio model does not have.
+    """
     import pinocchio as pin
 
     model = pin.buildModelFromUrdf(urdf)
     data = model.createData()
-    tip = model.getFrameId(chain.tip_link, pin.FrameType.BODY)
-    base = model.getFrameId(chain.base_link, pin.FrameType.BODY)
+    tip_name = tip_frame or chain.tip_link
+    for name in (tip_name, chain.base_link):
+        if not model.existFrame(name):
+            raise ValueError(f"Pinocchio's model of {urdf} has no frame {name!r}")
+    tip = model.getFrameId(tip_name)
+    base = model.getFrameId(chain.base_link)
+    # Continuous joints have nq = 2 (cos, sin) in Pinocchio: build q through integrate().
     idx_v = [model.joints[model.getJointId(n)].idx_v for n in chain.joint_names]
+    if len(set(idx_v)) != chain.dof:
+        raise ValueError(f"Pinocchio's model of {urdf} lacks some of {chain.joint_names}")
     pos, rot = np.empty((len(q), 3)), np.empty((len(q), 3, 3))
     v = np.zeros(model.nv)
     for i, qi in enumerate(q):
