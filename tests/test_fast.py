@@ -445,3 +445,20 @@ def test_works_in_a_forked_child():
     os.close(w)
     _, status = os.waitpid(pid, 0)
     assert os.read(r, 1) == b"1" and status == 0
+
+
+def test_pickles_for_spawned_workers():
+    import pickle
+
+    chunks = synthetic_chunks(50, 10, 7, seed=21)
+    tok = FastTokenizer.fit(chunks)
+    back = pickle.loads(pickle.dumps(tok))
+    assert back.encode(chunks) == tok.encode(chunks)
+    assert (back.scale, back.vocab_size, back.min_token) == (
+        tok.scale,
+        tok.vocab_size,
+        tok.min_token,
+    )
+    assert (back.time_horizon, back.action_dim) == (10, 7)
+    with pytest.raises(ValueError, match="<state>: missing tokenizer"):
+        FastTokenizer._from_state('{"processor_config": {}}')

@@ -552,16 +552,8 @@ impl FastTokenizer {
             message: e.to_string(),
         };
         std::fs::create_dir_all(dir).map_err(|e| file_err(dir, &e))?;
-        let mut config = Map::new();
-        let opt = |v: Option<usize>| v.map_or(Value::Null, Value::from);
-        config.insert("action_dim".into(), opt(self.action_dim));
-        config.insert("min_token".into(), self.min_token.into());
-        config.insert("processor_class".into(), PROCESSOR_CLASS.into());
-        config.insert("scale".into(), self.scale.into());
-        config.insert("time_horizon".into(), opt(self.time_horizon));
-        config.insert("vocab_size".into(), self.vocab_size.into());
-        let config =
-            serde_json::to_string_pretty(&Value::Object(config)).map_err(|e| file_err(dir, &e))?;
+        let config = serde_json::to_string_pretty(&Value::Object(self.config_map()))
+            .map_err(|e| file_err(dir, &e))?;
         let write = |name: &str, text: &str| {
             let p = dir.join(name);
             std::fs::write(&p, text).map_err(|e| file_err(&p, &e))
@@ -594,8 +586,67 @@ impl FastTokenizer {
     pub fn load(dir: &Path) -> Result<Self> {
         let config_path = dir.join("processor_config.json");
         let config = read_object(&config_path)?;
+        let mut tok_dir = dir.to_path_buf();
+        if !dir.join("tokenizer.json").exists() && dir.join("bpe_tokenizer/tokenizer.json").exists()
+        {
+            tok_dir = dir.join("bpe_tokenizer");
+        }
+        let tok_path = tok_dir.join("tokenizer.json");
+        let bpe = read_bpe(&tok_path)?;
+        for name in ["tokenizer_config.json", "special_tokens_map.json"] {
+            let p = tok_dir.join(name);
+            if p.exists() {
+                read_object(&p)?;
+            }
+        }
+        Self::from_config(&config, &config_path.display().to_string(), bpe)
+    }
+
+    /// The processor_config.json fields.
+    fn config_map(&self) -> Map<String, Value> {
+        let mut config = Map::new();
+        let opt = |v: Option<usize>| v.map_or(Value::Null, Value::from);
+        config.insert("action_dim".into(), opt(self.action_dim));
+        config.insert("min_token".into(), self.min_token.into());
+        config.insert("processor_class".into(), PROCESSOR_CLASS.into());
+        config.insert("scale".into(), self.scale.into());
+        config.insert("time_horizon".into(), opt(self.time_horizon));
+        config.insert("vocab_size".into(), self.vocab_size.into());
+        config
+    }
+
+    /// The whole tokenizer as one JSON text (processor config and tokenizer.json), for pickling.
+    pub fn to_state(&self) -> Result<String> {
+        let state = serde_json::json!({
+            "processor_config": Value::Object(self.config_map()),
+            "tokenizer": self.tokenizer_json()?,
+        });
+        Ok(state.to_string())
+    }
+
+    /// The inverse of [`to_state`](Self::to_state), with the checks of [`load`](Self::load).
+    pub fn from_state(text: &str) -> Result<Self> {
+        let bad = |message: String| CodecError::File {
+            path: "<state>".into(),
+            message,
+        };
+        let state: Value = serde_json::from_str(text).map_err(|e| bad(format!("not JSON: {e}")))?;
+        let config = state
+            .get("processor_config")
+            .and_then(Value::as_object)
+            .ok_or_else(|| bad("missing processor_config".into()))?;
+        let tokenizer = state
+            .get("tokenizer")
+            .and_then(Value::as_str)
+            .ok_or_else(|| bad("missing tokenizer".into()))?;
+        let bpe = parse_bpe(tokenizer.as_bytes(), "<state>")?;
+        Self::from_config(config, "<state>", bpe)
+    }
+
+    /// A tokenizer from processor_config.json's fields and its BPE; `origin` names the config.
+    fn from_config(config: &Map<String, Value>, origin: &str, bpe: Tokenizer) -> Result<Self> {
         let field_err = |message: String| CodecError::File {
-            path: config_path.display().to_string(),
+            path: origin.to_owned(),
             message,
         };
         let scale = config
@@ -638,19 +689,6 @@ impl FastTokenizer {
         };
         let (time_horizon, action_dim) = (dim("time_horizon")?, dim("action_dim")?);
 
-        let mut tok_dir = dir.to_path_buf();
-        if !dir.join("tokenizer.json").exists() && dir.join("bpe_tokenizer/tokenizer.json").exists()
-        {
-            tok_dir = dir.join("bpe_tokenizer");
-        }
-        let tok_path = tok_dir.join("tokenizer.json");
-        let bpe = read_bpe(&tok_path)?;
-        for name in ["tokenizer_config.json", "special_tokens_map.json"] {
-            let p = tok_dir.join(name);
-            if p.exists() {
-                read_object(&p)?;
-            }
-        }
         let pieces = piece_table(&bpe);
         Ok(Self {
             scale,
@@ -856,7 +894,13 @@ fn read_bpe(tok_path: &Path) -> Result<Tokenizer> {
         path: tok_path.display().to_string(),
         message: e.to_string(),
     })?;
-    let json: Value = serde_json::from_slice(&bytes).map_err(|e| CodecError::File {
+    parse_bpe(&bytes, &tok_path.display().to_string())
+}
+
+/// [`read_bpe`] on bytes already read; `origin` names them in errors.
+fn parse_bpe(bytes: &[u8], origin: &str) -> Result<Tokenizer> {
+    let tok_path = std::path::Path::new(origin);
+    let json: Value = serde_json::from_slice(bytes).map_err(|e| CodecError::File {
         path: tok_path.display().to_string(),
         message: format!("not JSON: {e}"),
     })?;
@@ -864,7 +908,7 @@ fn read_bpe(tok_path: &Path) -> Result<Tokenizer> {
         path: tok_path.display().to_string(),
         message,
     })?;
-    let bpe = Tokenizer::from_bytes(&bytes).map_err(|e| CodecError::File {
+    let bpe = Tokenizer::from_bytes(bytes).map_err(|e| CodecError::File {
         path: tok_path.display().to_string(),
         message: format!("not a valid tokenizers file: {e}"),
     })?;

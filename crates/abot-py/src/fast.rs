@@ -219,6 +219,19 @@ impl FastTokenizer {
         self.inner.bpe_vocab_size()
     }
 
+    /// Pickling (spawned DataLoader workers): the tokenizer as one JSON text.
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, (String,))> {
+        let state = slf.borrow().inner.to_state().map_err(codec_to_py)?;
+        Ok((slf.get_type().getattr("_from_state")?, (state,)))
+    }
+
+    #[staticmethod]
+    fn _from_state(state: &str) -> PyResult<Self> {
+        Ok(Self {
+            inner: CoreFast::from_state(state).map_err(codec_to_py)?,
+        })
+    }
+
     fn __repr__(&self) -> String {
         let opt = |v: Option<usize>| v.map_or_else(|| "None".into(), |v| v.to_string());
         format!(
