@@ -233,3 +233,17 @@ def test_pickling_for_spawned_workers():
     )
     frozen = NormStats.from_dict(s.to_dict(), quantiles=(0.01, 0.5, 0.99))
     assert pickle.loads(pickle.dumps(frozen)).to_dict() == frozen.to_dict()
+
+
+def test_merging_keeps_the_documented_resolution():
+    """Merges re-bin to cover the data, not the whole grid: many shifted episodes stay within
+    the sketch's bound of 2 bins of width range/(2^16 - 2)."""
+    episodes = [rng.uniform(0, 1, size=(2_000, 1)) + 0.3 * k for k in range(40)]
+    merged = NormStats(1, quantiles=(0.01, 0.25, 0.5, 0.75, 0.99)).update(episodes[0])
+    for e in episodes[1:]:
+        merged = merged.merge(NormStats(1, quantiles=(0.01, 0.25, 0.5, 0.75, 0.99)).update(e))
+    pooled = np.concatenate(episodes)[:, 0]
+    bound = 2 * (pooled.max() - pooled.min()) / (2**16 - 2)
+    d = merged.to_dict()
+    for q, key in [(0.01, "q01"), (0.25, "q25"), (0.5, "q50"), (0.75, "q75"), (0.99, "q99")]:
+        assert abs(d[key][0] - np.quantile(pooled, q)) <= bound

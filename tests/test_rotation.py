@@ -207,23 +207,21 @@ def test_gimbal_lock_compare_matrices(seq):
     ours = R.rotvec_to_euler(r, seq)
     ours_m = Rotation.from_euler(seq, ours).as_matrix()
     assert np.abs(ours_m - Rotation.from_rotvec(r).as_matrix()).max() <= TOL
-    assert np.abs(R.euler_to_rotvec(ours, seq) - R.to_rotvec(r, "rotvec")).max() <= 1e-11 or (
-        angle_between(R.euler_to_rotvec(ours, seq), r).max() <= TOL
-    )
+    assert angle_between(R.euler_to_rotvec(ours, seq), r).max() <= TOL
 
 
-@pytest.mark.parametrize("seq", ["xyz", "ZYX", "zxz", "YXY"])
+@pytest.mark.parametrize("seq", ["zxz", "ZXZ", "xyx", "YZY"])
 def test_exact_gimbal_lock_uses_scipy_convention(seq):
-    symmetric = seq[0].lower() == seq[2].lower()
-    e = np.array([[0.3, 0.0 if symmetric else np.pi / 2, 0.4]])
-    r = Rotation.from_euler(seq, e).as_rotvec()
+    """A rotation about the first axis of a symmetric sequence is exactly degenerate: the third
+    angle is 0 and the first carries the whole rotation, as scipy returns it (scipy warns)."""
+    axis = "xyz".index(seq[0].lower())
+    r = np.zeros((3, 3))
+    r[:, axis] = [0.7, -2.0, 3.0]
     ours = R.rotvec_to_euler(r, seq)
-    # When the decomposition is exactly degenerate the third angle is 0 and the first takes it all.
-    m = Rotation.from_euler(seq, ours).as_matrix()
-    assert np.abs(m - Rotation.from_rotvec(r).as_matrix()).max() <= TOL
-    if abs(ours[0, 2]) > 1e-12:
-        # Round-off left the rotation just off the singularity: the general formula applied.
-        assert abs(abs(ours[0, 1]) - abs(e[0, 1])) <= 1e-7
+    with pytest.warns(UserWarning, match="Gimbal lock"):
+        peer = Rotation.from_rotvec(r).as_euler(seq)
+    assert np.abs(ours - peer).max() <= TOL
+    assert (ours[:, 1:] == 0).all()
 
 
 def test_nearly_orthonormal_matrices_are_projected_like_scipy():

@@ -114,25 +114,18 @@ pub fn normalize(
     mask: Option<&[bool]>,
     clip: bool,
 ) -> Result<Vec<f64>> {
-    let d = stats.dim();
-    check(x, d)?;
-    let a = affine(stats, mode, mask)?;
-    Ok(x.iter()
-        .enumerate()
-        .map(|(i, &v)| {
-            let (c, g) = a[i % d];
-            let y = (v - c) * g;
-            if clip {
-                y.clamp(-1.0, 1.0)
-            } else {
-                y
-            }
-        })
-        .collect())
+    map_dims(x, stats, mode, mask, |v, c, g| {
+        let y = (v - c) * g;
+        if clip {
+            y.clamp(-1.0, 1.0)
+        } else {
+            y
+        }
+    })
 }
 
-/// The inverse of [`normalize`] (without clipping): zero-range dims come back as their constant
-/// value, masked dims as 0.
+/// The inverse of [`normalize`] (clipping its input first if asked): zero-range dims come back
+/// as their constant value, masked dims as 0.
 pub fn unnormalize(
     y: &[f64],
     stats: &NormStats,
@@ -140,19 +133,29 @@ pub fn unnormalize(
     mask: Option<&[bool]>,
     clip: bool,
 ) -> Result<Vec<f64>> {
+    map_dims(y, stats, mode, mask, |v, c, g| {
+        let v = if clip { v.clamp(-1.0, 1.0) } else { v };
+        if g == 0.0 {
+            c
+        } else {
+            c + v / g
+        }
+    })
+}
+
+/// `f(value, center, gain)` for every value, with its dimension's affine map.
+fn map_dims(
+    x: &[f64],
+    stats: &NormStats,
+    mode: NormMode,
+    mask: Option<&[bool]>,
+    f: impl Fn(f64, f64, f64) -> f64,
+) -> Result<Vec<f64>> {
     let d = stats.dim();
-    check(y, d)?;
+    check(x, d)?;
     let a = affine(stats, mode, mask)?;
-    Ok(y.iter()
+    Ok(x.iter()
         .enumerate()
-        .map(|(i, &v)| {
-            let (c, g) = a[i % d];
-            let v = if clip { v.clamp(-1.0, 1.0) } else { v };
-            if g == 0.0 {
-                c
-            } else {
-                c + v / g
-            }
-        })
+        .map(|(i, &v)| f(v, a[i % d].0, a[i % d].1))
         .collect())
 }

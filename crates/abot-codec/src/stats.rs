@@ -98,13 +98,12 @@ impl Sketch {
 
     /// Re-bins onto a coarser (or equal) grid that also covers `[lo, hi]`. Exact: old bins nest
     /// inside new ones because both widths are powers of two and bases are multiples of them.
-    fn widen(&mut self, lo: f64, hi: f64) {
-        let (old_lo, old_hi) = (
-            self.base * self.width,
-            (self.base + BINS as f64 - 1.0) * self.width,
-        );
-        let (lo, hi) = (lo.min(old_lo), hi.max(old_hi));
-        let width = width_for(lo, hi, self.width);
+    fn widen(&mut self, lo: f64, hi: f64, at_least: f64) {
+        let (lo, hi) = match self.occupied() {
+            Some((old_lo, old_hi)) => (lo.min(old_lo), hi.max(old_hi)),
+            None => (lo, hi),
+        };
+        let width = width_for(lo, hi, at_least.max(self.width));
         let base = (lo / width).floor();
         let mut counts = vec![0; BINS];
         for (j, &c) in self.counts.iter().enumerate().filter(|(_, &c)| c > 0) {
@@ -120,7 +119,7 @@ impl Sketch {
 
     fn add(&mut self, values: &[f64], lo: f64, hi: f64) {
         if !self.covers(lo, hi) {
-            self.widen(lo, hi);
+            self.widen(lo, hi, self.width);
         }
         // 1/width is a power of two too (widths stay far from the subnormal range), so the
         // product is as exact as the division.
@@ -133,11 +132,23 @@ impl Sketch {
         }
     }
 
+    /// Starts of the first and last non-empty bins: what a coarser grid must cover. (The
+    /// whole grid spans up to twice the data; covering it would coarsen merges for nothing.)
+    fn occupied(&self) -> Option<(f64, f64)> {
+        let first = self.counts.iter().position(|&c| c > 0)?;
+        let last = self.counts.iter().rposition(|&c| c > 0)?;
+        Some((
+            (self.base + first as f64) * self.width,
+            (self.base + last as f64) * self.width,
+        ))
+    }
+
     fn merge(&mut self, other: &Self) {
-        let other_lo = other.base * other.width;
-        let other_hi = (other.base + BINS as f64 - 1.0) * other.width;
+        let Some((other_lo, other_hi)) = other.occupied() else {
+            return;
+        };
         if other.width > self.width || !self.covers(other_lo, other_hi) {
-            self.widen(other_lo, other_hi);
+            self.widen(other_lo, other_hi, other.width);
         }
         for (j, &c) in other.counts.iter().enumerate().filter(|(_, &c)| c > 0) {
             let start = (other.base + j as f64) * other.width;

@@ -47,6 +47,23 @@ fn check_rows(arg: &'static str, x: &[f64], dim: usize) -> Result<usize> {
     Ok(x.len() / dim)
 }
 
+/// Rows of `x` (named, of width `dim`), checked to match the `states` rows one for one.
+fn paired_rows(
+    (arg, x, dim): (&'static str, &[f64], usize),
+    states: &[f64],
+    sd: usize,
+) -> Result<usize> {
+    let n = check_rows(arg, x, dim)?;
+    let ns = check_rows("states", states, sd)?;
+    if n != ns {
+        return Err(CodecError::Shape {
+            arg: "states",
+            message: format!("{ns} rows but {arg} has {n}; one state per action"),
+        });
+    }
+    Ok(n)
+}
+
 /// The end-effector pose (position, unit quaternion) an arm's state row describes.
 fn state_pose(arm: &ResolvedArm, row: &[f64], t: usize) -> Result<(Vec3, Quat)> {
     match &arm.state {
@@ -114,14 +131,7 @@ pub fn to_unified(
     spec: &Resolved,
 ) -> Result<(Vec<f64>, [bool; 14])> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
-    let n = check_rows("actions", actions, ad)?;
-    let ns = check_rows("states", states, sd)?;
-    if n != ns {
-        return Err(CodecError::Shape {
-            arg: "states",
-            message: format!("{ns} rows but actions has {n}; one state per action"),
-        });
-    }
+    let n = paired_rows(("actions", actions, ad), states, sd)?;
     // A row costs ≈ 75 ns: a 1,000-step trajectory is worth splitting over the pool already.
     let out = map_chunked(n, 14, 256, |t, row| {
         let (a, s) = (
@@ -200,14 +210,7 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
 /// (for an arm with more than 6 joints, the solution nearest that seed).
 pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
-    let n = check_rows("unified", unified, 14)?;
-    let ns = check_rows("states", states, sd)?;
-    if n != ns {
-        return Err(CodecError::Shape {
-            arg: "states",
-            message: format!("{ns} rows but unified has {n}; one state per action"),
-        });
-    }
+    let n = paired_rows(("unified", unified, 14), states, sd)?;
     let mut out = vec![0.0; n * ad];
     for t in 0..n {
         let s = &states[t * sd..(t + 1) * sd];

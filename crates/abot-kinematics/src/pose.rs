@@ -9,8 +9,8 @@
 use crate::error::{Fault, KinError, Result};
 use crate::parallel::map_items;
 use crate::rotation::{
-    add3, item_err, quat_conj, quat_mul, quat_rotate, quat_to_rotvec_unit, rotvec_to_quat, sub3,
-    to_quats, Quat, Repr, Vec3,
+    add3, item_err, quat_conj, quat_mul, quat_rotate, quat_to_rotvec_unit, sub3, to_quats, Quat,
+    Repr, Vec3,
 };
 
 /// The frame deltas are expressed in.
@@ -184,15 +184,6 @@ pub fn integrate_deltas(
     check_len("deltas", deltas, batch * n * 6, "batch x N x 6")?;
     check_finite_items("pos0", pos0, 3)?;
     check_finite_items("deltas", deltas, 6)?;
-    // The rotation parts must be valid rotation vectors too (no overflowing norm).
-    to_quats(
-        "deltas",
-        &deltas
-            .chunks_exact(6)
-            .flat_map(|d| [d[3], d[4], d[5]])
-            .collect::<Vec<_>>(),
-        Repr::Rotvec,
-    )?;
     let q0 = to_quats("rot0", rot0, repr)?;
     let poses = map_items(batch, (n + 1) * 6, |b, o| {
         let (p_start, q_start) = (vec_at(pos0, b), quat_at(&q0, b));
@@ -202,7 +193,8 @@ pub fn integrate_deltas(
         for i in 0..n {
             let d = &deltas[(b * n + i) * 6..(b * n + i + 1) * 6];
             let dp = [d[0], d[1], d[2]];
-            let dq = rotvec_to_quat([d[3], d[4], d[5]]);
+            // Finite was checked above; the rotation vector must also have a finite norm.
+            let dq = Repr::Rotvec.to_quat(&d[3..6]).map_err(|f| (b * n + i, f))?;
             (p, q) = match (frame, mode) {
                 (Frame::Ee, Mode::Step) => (add3(p, quat_rotate(q, dp)), quat_mul(q, dq)),
                 (Frame::Base, Mode::Step) => (add3(p, dp), quat_mul(dq, q)),
@@ -219,9 +211,15 @@ pub fn integrate_deltas(
             o[at..at + 3].copy_from_slice(&p);
             o[at + 3..at + 6].copy_from_slice(&quat_to_rotvec_unit(q));
         }
-        Ok::<(), Fault>(())
+        Ok(())
     })
-    .map_err(item_err("deltas"))?;
+    .map_err(
+        |(_, (index, fault)): (usize, (usize, Fault))| KinError::Item {
+            arg: "deltas",
+            index,
+            fault,
+        },
+    )?;
     let (mut pos, mut rv) = (
         Vec::with_capacity(poses.len() / 2),
         Vec::with_capacity(poses.len() / 2),
