@@ -57,6 +57,37 @@ def test_base_frame_deltas_become_ee_deltas_and_back():
     assert np.abs(st[:, 13] - (states[:, 6] + 1) / 2).max() <= 1e-15
 
 
+OSC = LIBERO.replace('repr = "rotvec" }', 'repr = "rotvec", position_scale = 0.05, rotation_scale = 0.5 }', 1).replace(
+    "open = -1.0, closed = 1.0 }", "open = -1.0, closed = 1.0, state_open = 0.04, state_closed = 0.0 }"
+)
+
+
+def test_scaled_osc_deltas_and_a_state_gripper_in_metres():
+    spec = ActionSpec.from_toml(OSC)
+    assert spec.to_dict()["arms"][0]["action"]["rotation_scale"] == 0.5
+    r = random_rotations(T)
+    states = np.column_stack(
+        [rng.normal(size=(T, 3)), r.as_rotvec(), rng.uniform(0, 0.04, T), rng.normal(size=T)]
+    )
+    actions = rng.uniform(-1, 1, size=(T, 7))
+    u, _ = to_unified(actions, states, spec)
+    # robosuite's OSC: the goal is R_delta @ R with R_delta = exp(0.5 * a[3:6]), p + 0.05 * a[:3].
+    goal = Rotation.from_rotvec(0.5 * actions[:, 3:6]) * r
+    assert np.abs(u[:, 7:10] - r.inv().apply(0.05 * actions[:, :3])).max() <= 1e-12
+    assert np.abs(u[:, 10:13] - (r.inv() * goal).as_rotvec()).max() <= 1e-12
+    assert np.abs(from_unified(u, states, spec) - actions).max() <= 1e-9
+    st = unified_state(states, spec)
+    assert np.abs(st[:, 13] - (0.04 - states[:, 6]) / 0.04).max() <= 1e-15
+
+
+def test_rotation_scale_needs_rotation_vectors():
+    bad = OSC.replace('repr = "rotvec", position', 'repr = "euler_xyz", position')
+    with pytest.raises(abot_core.AbotError, match=r"arms\[0\]\.action\.rotation_scale needs"):
+        ActionSpec.from_toml(bad)
+    with pytest.raises(abot_core.AbotError, match=r"state_open \(0\) and state_closed \(0\) must be finite and differ"):
+        ActionSpec.from_toml(OSC.replace("state_open = 0.04", "state_open = 0.0"))
+
+
 ALOHA = {
     "action_dim": 16,
     "state_dim": 16,

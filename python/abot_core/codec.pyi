@@ -106,7 +106,7 @@ class ActionSpec:
         [[arms]]                         # one or two
         side = "right"                   # single-arm sources: right
         action = { type = "delta", frame = "base", position = [0, 3], rotation = [3, 6],
-                   repr = "rotvec", position_scale = 1.0 }
+                   repr = "rotvec", position_scale = 1.0, rotation_scale = 1.0 }
         #  or { type = "absolute", position = [...], rotation = [...], repr = "..." }
         #  or { type = "joints", indices = [0, 7] }          (targets of the state's chain)
         state = { type = "pose", position = [0, 3], rotation = [3, 6], repr = "rotvec" }
@@ -114,6 +114,10 @@ class ActionSpec:
         #  or { type = "joints", indices = [0, 7], urdf = "...", base_link = "...",
         #       tip_link = "...", tcp = [x, y, z, roll, pitch, yaw] }
         gripper = { action = 6, state = 6, open = -1.0, closed = 1.0 }
+        #  optional state_open / state_closed where the state's scale differs from the action's
+
+    ``position_scale`` is metres and ``rotation_scale`` radians (rotation vectors only) per
+    action unit, e.g. 0.05 and 0.5 for robosuite's OSC controller.
 
     Slices are ``[start, end)``. A rotation absent from a delta or absolute action means no
     rotation is commanded. Every action index must belong to an arm or to ``ignore``.

@@ -48,6 +48,9 @@ pub enum ActionKind {
         /// Metres per action unit (e.g. 0.01 for MetaWorld).
         #[serde(default = "one")]
         position_scale: f64,
+        /// Radians per action unit of a `rotvec` rotation (e.g. 0.5 for robosuite's OSC).
+        #[serde(default = "one")]
+        rotation_scale: f64,
     },
     /// Joint position targets of the state's chain (same order as the state's joints).
     Joints {
@@ -98,6 +101,24 @@ pub struct GripperSpec {
     pub open: f64,
     /// The raw value meaning fully closed (unified 1).
     pub closed: f64,
+    /// The state's raw value meaning fully open, where it differs from the action's (e.g. a
+    /// finger opening in metres while the command is ±1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_open: Option<f64>,
+    /// The state's raw value meaning fully closed, where it differs from the action's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_closed: Option<f64>,
+}
+
+impl GripperSpec {
+    /// The state's open and closed values (the action's unless given).
+    #[must_use]
+    pub fn state_range(&self) -> (f64, f64) {
+        (
+            self.state_open.unwrap_or(self.open),
+            self.state_closed.unwrap_or(self.closed),
+        )
+    }
 }
 
 /// One arm of a source.
@@ -176,6 +197,8 @@ pub enum ResolvedAction {
         rotation: Option<(Slice, Repr)>,
         /// Metres per unit.
         position_scale: f64,
+        /// Radians per unit (rotation vectors only).
+        rotation_scale: f64,
     },
     /// Joint targets.
     Joints {
@@ -362,18 +385,35 @@ impl ActionSpec {
                     rotation,
                     repr,
                     position_scale,
+                    rotation_scale,
                 } => {
-                    if !(position_scale.is_finite() && *position_scale > 0.0) {
-                        return Err(bad(format!("arms[{k}].action.position_scale must be positive, got {position_scale}")));
+                    for (name, v) in [
+                        ("position_scale", position_scale),
+                        ("rotation_scale", rotation_scale),
+                    ] {
+                        if !(v.is_finite() && *v > 0.0) {
+                            return Err(bad(format!(
+                                "arms[{k}].action.{name} must be positive, got {v}"
+                            )));
+                        }
                     }
                     let frame = Frame::parse("frame", frame)
                         .map_err(|e| bad(format!("arms[{k}].action.{e}")))?;
                     let rotation = claim_pose(&mut act, k, *position, *rotation, repr.as_ref())?;
+                    // Scaling components is a rotation scale only for rotation vectors.
+                    if (rotation_scale - 1.0).abs() > 0.0
+                        && !matches!(rotation, Some((_, Repr::Rotvec)))
+                    {
+                        return Err(bad(format!(
+                            "arms[{k}].action.rotation_scale needs a rotation with repr \"rotvec\""
+                        )));
+                    }
                     ResolvedAction::Delta {
                         frame,
                         position: *position,
                         rotation,
                         position_scale: *position_scale,
+                        rotation_scale: *rotation_scale,
                     }
                 }
                 ActionKind::Joints { indices } => {
@@ -474,12 +514,18 @@ impl ActionSpec {
                         format!("arms[{k}].gripper.state"),
                     )?;
                 }
-                if !(g.open.is_finite() && g.closed.is_finite()) || (g.open - g.closed).abs() == 0.0
-                {
-                    return Err(bad(format!(
-                        "arms[{k}].gripper: open ({}) and closed ({}) must be finite and differ",
-                        g.open, g.closed
-                    )));
+                let (so, sc) = g.state_range();
+                for (what, open, closed) in [("open", g.open, g.closed), ("state_open", so, sc)] {
+                    if !(open.is_finite() && closed.is_finite()) || (open - closed).abs() == 0.0 {
+                        let other = if what == "open" {
+                            "closed"
+                        } else {
+                            "state_closed"
+                        };
+                        return Err(bad(format!(
+                            "arms[{k}].gripper: {what} ({open}) and {other} ({closed}) must be finite and differ"
+                        )));
+                    }
                 }
             }
             arms.push(ResolvedArm {

@@ -100,11 +100,10 @@ pub fn unified_state(states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
             let o = &mut out[t * 14 + arm.side.offset()..][..7];
             o[..3].copy_from_slice(&p);
             o[3..6].copy_from_slice(&quat_to_rotvec_unit(q));
-            if let Some(g) = arm
-                .gripper
-                .as_ref()
-                .and_then(|g| g.state.map(|s| gripper_to_unit(row[s], g.open, g.closed)))
-            {
+            if let Some(g) = arm.gripper.as_ref().and_then(|g| {
+                let (open, closed) = g.state_range();
+                g.state.map(|s| gripper_to_unit(row[s], open, closed))
+            }) {
                 o[6] = g;
             }
         }
@@ -187,9 +186,18 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
             position,
             rotation,
             position_scale,
+            rotation_scale,
         } => {
             let dp = vec3(at(a, *position)).map(|v| v * position_scale);
             let dr = match rotation {
+                Some((sl, Repr::Rotvec)) => {
+                    let r = vec3(at(a, *sl)).map(|v| v * rotation_scale);
+                    quat_to_rotvec_unit(
+                        Repr::Rotvec
+                            .to_quat(&r)
+                            .map_err(|e| item("actions", t, "rotation", e))?,
+                    )
+                }
                 Some((sl, repr)) => quat_to_rotvec_unit(
                     repr.to_quat(at(a, *sl))
                         .map_err(|e| item("actions", t, "rotation", e))?,
@@ -231,6 +239,7 @@ pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<
                     position,
                     rotation,
                     position_scale,
+                    rotation_scale,
                 } => {
                     let (dp, dr) = match frame {
                         Frame::Ee => (dp, dr),
@@ -238,7 +247,11 @@ pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<
                     };
                     a[position[0]..position[1]].copy_from_slice(&dp.map(|v| v / position_scale));
                     if let Some((sl, repr)) = rotation {
-                        write(*repr, rotvec_to_quat(dr), &mut a[sl[0]..sl[1]]);
+                        let out = &mut a[sl[0]..sl[1]];
+                        write(*repr, rotvec_to_quat(dr), out);
+                        for v in out {
+                            *v /= rotation_scale;
+                        }
                     }
                 }
                 ResolvedAction::Joints { indices } => {
