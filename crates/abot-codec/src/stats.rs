@@ -185,9 +185,20 @@ struct Dim {
     mean: f64,
     /// Sum of squared deviations from the mean.
     m2: f64,
+    // An empty dimension's bounds are ±inf, which JSON writes as null.
+    #[serde(deserialize_with = "or_inf")]
     min: f64,
+    #[serde(deserialize_with = "or_neg_inf")]
     max: f64,
     sketch: Option<Sketch>,
+}
+
+fn or_inf<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
+}
+
+fn or_neg_inf<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NEG_INFINITY))
 }
 
 impl Dim {
@@ -553,6 +564,10 @@ impl NormStats {
             arr.iter()
                 .enumerate()
                 .map(|(i, x)| {
+                    // Dimensions with nothing counted (masked everywhere) are written as null.
+                    if x.is_null() {
+                        return Ok(f64::NAN);
+                    }
                     x.as_f64()
                         .ok_or_else(|| bad(format!("{key}[{i}] is not a number")))
                 })
@@ -593,6 +608,20 @@ impl NormStats {
         let count: Vec<u64> = (0..d)
             .map(|j| *count.get(j).or(count.first()).unwrap_or(&0.0) as u64)
             .collect();
+        let lists = [("mean", &mean), ("std", &std), ("min", &min), ("max", &max)];
+        let named = quantiles.iter().map(|&l| quantile_key(l)).collect::<Vec<_>>();
+        let all = lists
+            .into_iter()
+            .map(|(k, v)| (k.to_owned(), v))
+            .chain(named.into_iter().zip(quantile_lists.iter()));
+        for (key, values) in all {
+            if let Some(j) = (0..d).find(|&j| count[j] > 0 && !values[j].is_finite()) {
+                return Err(bad(format!(
+                    "{key}[{j}] is not a finite number but count[{j}] is {}",
+                    count[j]
+                )));
+            }
+        }
         let dims = (0..d)
             .map(|j| Dim {
                 count: count[j],

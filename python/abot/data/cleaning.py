@@ -1,0 +1,419 @@
+"""Cleaning rules for converted episodes, each with a reason code, and the report they fill.
+
+An episode is dropped when any rule fires; instructions may instead be *refined* (whitespace and
+case normalised, or translated by a user's hook). Every decision is counted per dataset and
+reason in a :class:`Report`. Thresholds live in :class:`CleaningConfig`, whose field comments
+give the reason for each default.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import unicodedata
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Reason codes: episodes dropped.
+EMPTY_INSTRUCTION = "empty_instruction"
+GARBLED_INSTRUCTION = "garbled_instruction"
+NON_ENGLISH = "non_english"
+BLANK_FRAMES = "blank_frames"
+MOTION_BLUR = "motion_blur"
+ABNORMAL_LENGTH = "abnormal_length"
+ACTION_JUMP = "action_jump"
+TIMESTAMP_MISMATCH = "timestamp_mismatch"
+# Reason codes: kept but changed.
+INSTRUCTION_NORMALISED = "instruction_normalised"
+TRANSLATED = "translated"
+EXCLUDED_CAMERA = "excluded_camera"
+SUBTASK_DROPPED = "subtask_dropped"
+# Reason code: a whole source refused.
+AMBIGUOUS_SPEC = "ambiguous_spec"
+
+PLACEHOLDERS = frozenset(
+    "none null nan n/a na task default todo tbd test unknown placeholder instruction "
+    "no_instruction no-instruction empty dummy xxx".split()
+) | {"default task", "no instruction", "do something", "lorem ipsum"}
+
+Translate = Callable[[str], str | None]
+
+
+@dataclass(frozen=True)
+class CleaningConfig:
+    """Thresholds of the cleaning rules (defaults documented with their reason)."""
+
+    # Lowest English confidence (lingua, over the languages of `languages`) an instruction that
+    # lingua does not call English may have. Measured here: MetaWorld-style task names such as
+    # "peg insert side" score ≥ 0.12, while German/French/Spanish/Italian/Portuguese commands
+    # scored ≤ 0.074; 0.1 sits between, erring towards keeping.
+    min_english_confidence: float = 0.1
+    languages: tuple[str, ...] = (
+        *("ENGLISH", "CHINESE", "GERMAN", "FRENCH", "SPANISH", "ITALIAN"),
+        *("JAPANESE", "KOREAN", "RUSSIAN", "PORTUGUESE", "DUTCH"),
+    )
+    # A frame is blank when its grey-level standard deviation is below this (0-255 scale): a
+    # black, white or single-colour image; a textured scene is far above 10.
+    blank_std: float = 3.0
+    # Episodes whose sampled frames are blank more often than this are dropped: a camera that
+    # fails for a tenth of the episode leaves the policy blind for a whole action chunk or more.
+    max_blank_fraction: float = 0.1
+    # Variance of the 4-neighbour Laplacian (0-255 grey levels) below which a frame counts as
+    # motion-blurred; sharp renders and photos are in the hundreds, a 7x7 box blur of a
+    # textured image falls below 10.
+    min_sharpness: float = 10.0
+    # Episodes with more than this share of blurred sampled frames are dropped.
+    max_blur_fraction: float = 0.5
+    # Frames sampled per episode and camera for the image rules (evenly spaced): the image
+    # rules cost a PNG decode each.
+    frames_per_episode: int = 8
+    # Robust z-score |0.6745 (L - median) / MAD| above which an episode length is abnormal
+    # (Iglewicz & Hoaglin's outlier rule); applied with at least `min_episodes_for_length`
+    # episodes in the dataset, since a median of fewer says little.
+    max_length_z: float = 3.5
+    min_episodes_for_length: int = 5
+    # Episodes shorter than this are dropped whatever the others: they hold no motion to learn.
+    min_length: int = 5
+    # Per-step end-effector motion (unified actions and consecutive unified states) above these
+    # is a jump: far beyond what shipped controllers command in one step (LIBERO's OSC at most
+    # 0.087 m and 0.87 rad, MetaWorld 0.017 m), so only glitches and teleports trip them.
+    max_step_m: float = 0.2
+    max_step_rad: float = 1.0
+    # Largest relative deviation of a step between timestamps from 1/fps, and of a video
+    # segment's duration from length/fps (in frames): more means dropped or duplicated frames,
+    # so actions no longer line up with images.
+    max_timestamp_error: float = 0.25
+    max_video_error_frames: float = 1.5
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if isinstance(value, float | int) and not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"CleaningConfig.{name} must be finite and >= 0, got {value!r}")
+        if self.frames_per_episode < 1:
+            raise ValueError(
+                f"CleaningConfig.frames_per_episode must be >= 1, got {self.frames_per_episode}"
+            )
+
+
+# --- instructions -----------------------------------------------------------------------------
+
+_ESCAPES = re.compile(
+    r"\\[nrtx0ub'\"]|\\x[0-9a-fA-F]{2}|\x1b\[|&#\d+;|&[a-z]{2,6};|%[0-9A-Fa-f]{2}|Ã[\x80-\xbf]|â€"
+)
+_REPEAT = re.compile(r"(.)\1{3,}")
+_CONSONANTS = re.compile(r"[bcdfghjklmnpqrstvwxz]{6,}", re.IGNORECASE)
+
+
+def normalise_instruction(text: str) -> str:
+    """Whitespace collapsed, ends stripped of spaces and full stops, first letter lower case."""
+    t = " ".join(text.split()).strip().rstrip(".").strip()
+    return t[:1].lower() + t[1:] if t[:2] != t[:2].upper() else t
+
+
+def garbled(text: str) -> str | None:
+    """Why ``text`` looks garbled (escape sequences, control characters, nonsense runs), or
+    None."""
+    if any(unicodedata.category(c).startswith("C") for c in text):
+        return "control or format characters"
+    if m := _ESCAPES.search(text):
+        return f"escape sequence {m.group()!r}"
+    if m := _REPEAT.search(text):
+        return f"repeated character run {m.group()!r}"
+    if m := _CONSONANTS.search(text):
+        return f"consonant run {m.group()!r}"
+    if any(len(w) > 30 for w in text.split()):
+        return "a word longer than 30 characters"
+    letters = sum(c.isalpha() for c in text)
+    if letters < 0.6 * sum(not c.isspace() for c in text):
+        return "mostly non-letters"
+    return None
+
+
+@cache
+def _detector(languages: tuple[str, ...]) -> Any:
+    from lingua import Language, LanguageDetectorBuilder
+
+    return LanguageDetectorBuilder.from_languages(
+        *(getattr(Language, n) for n in languages)
+    ).build()
+
+
+def is_english(text: str, cfg: CleaningConfig) -> bool:
+    """Whether ``text`` reads as English: Latin script only, and lingua calls it English or
+    gives English at least ``cfg.min_english_confidence``."""
+    for c in text:
+        if c.isalpha() and not unicodedata.name(c, "").startswith("LATIN"):
+            return False
+    from lingua import Language
+
+    det = _detector(cfg.languages)
+    if det.detect_language_of(text) == Language.ENGLISH:
+        return True
+    return bool(
+        det.compute_language_confidence(text, Language.ENGLISH) >= cfg.min_english_confidence
+    )
+
+
+@dataclass(frozen=True)
+class InstructionVerdict:
+    """The cleaned instruction (None when dropped), why it was dropped, and how it was refined."""
+
+    text: str | None
+    dropped: tuple[str, ...] = ()
+    refined: tuple[str, ...] = ()
+    detail: str = ""
+
+
+def check_instruction(
+    text: str, cfg: CleaningConfig, translate: Translate | None = None
+) -> InstructionVerdict:
+    """Applies the instruction rules to one instruction.
+
+    Args:
+        text: the raw instruction.
+        cfg: thresholds.
+        translate: called on instructions that are not English; returns an English text or None.
+            The default (None) drops and reports them.
+    """
+    refined: list[str] = []
+    if (g := garbled(text)) is not None:
+        return InstructionVerdict(None, (GARBLED_INSTRUCTION,), detail=g)
+    t = normalise_instruction(text)
+    if t != text:
+        refined.append(INSTRUCTION_NORMALISED)
+    if t.lower() in PLACEHOLDERS or not any(c.isalpha() for c in t):
+        return InstructionVerdict(None, (EMPTY_INSTRUCTION,), detail=f"{text!r}")
+    if not is_english(t, cfg):
+        out = translate(t) if translate is not None else None
+        if out is None:
+            return InstructionVerdict(None, (NON_ENGLISH,), detail=f"{text!r}")
+        again = check_instruction(out, cfg)
+        if again.text is None or not is_english(again.text, cfg):
+            return InstructionVerdict(None, (NON_ENGLISH,), detail=f"translation {out!r} rejected")
+        return InstructionVerdict(again.text, (), (*refined, TRANSLATED))
+    return InstructionVerdict(t, (), tuple(refined))
+
+
+# --- frames -----------------------------------------------------------------------------------
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    """Grey levels (H, W) float64 of an (H, W, 3) or (H, W) uint8 image (ITU-R BT.601)."""
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim == 3:
+        img = img[..., :3] @ np.array([0.299, 0.587, 0.114])
+    return img
+
+
+def sharpness(image: np.ndarray) -> float:
+    """Variance of the 4-neighbour Laplacian of the grey image (interior pixels)."""
+    g = grey(image)
+    if min(g.shape) < 3:
+        return 0.0
+    lap = g[:-2, 1:-1] + g[2:, 1:-1] + g[1:-1, :-2] + g[1:-1, 2:] - 4 * g[1:-1, 1:-1]
+    return float(lap.var())
+
+
+def check_frames(frames: list[np.ndarray], cfg: CleaningConfig) -> tuple[str, str] | None:
+    """(reason, detail) when sampled frames of one camera are too often blank or blurred."""
+    if not frames:
+        return None
+    stds = np.array([grey(f).std() for f in frames])
+    blank = stds < cfg.blank_std
+    if blank.mean() > cfg.max_blank_fraction:
+        return (
+            BLANK_FRAMES,
+            f"{blank.sum()} of {len(frames)} sampled frames blank (grey std < {cfg.blank_std})",
+        )
+    sharp = np.array([sharpness(f) for f, b in zip(frames, blank, strict=True) if not b])
+    blurred = sharp < cfg.min_sharpness
+    if len(sharp) and blurred.mean() > cfg.max_blur_fraction:
+        return MOTION_BLUR, (
+            f"{blurred.sum()} of {len(sharp)} sampled frames blurred "
+            f"(Laplacian variance median {np.median(sharp):.1f} < {cfg.min_sharpness})"
+        )
+    return None
+
+
+def sample_positions(length: int, cfg: CleaningConfig) -> np.ndarray:
+    """Frame positions within an episode that the image rules look at (evenly spaced)."""
+    n = min(length, cfg.frames_per_episode)
+    return np.unique(np.linspace(0, length - 1, n).round().astype(np.int64))
+
+
+# --- numbers ----------------------------------------------------------------------------------
+
+
+def length_outliers(lengths: np.ndarray, cfg: CleaningConfig) -> np.ndarray:
+    """Which episodes of one dataset have an abnormal length (robust z-score, or too short)."""
+    lengths = np.asarray(lengths, dtype=np.float64)
+    out = lengths < cfg.min_length
+    if len(lengths) >= cfg.min_episodes_for_length:
+        med = np.median(lengths)
+        mad = np.median(np.abs(lengths - med))
+        # With most lengths equal the MAD is 0; the mean absolute deviation then still
+        # scales the few that differ (1.2533 makes it consistent for normal data, as 1.4826
+        # does for the MAD).
+        scale = mad / 0.6745 if mad > 0 else 1.2533 * np.mean(np.abs(lengths - med))
+        if scale > 0:
+            out |= np.abs(lengths - med) / scale > cfg.max_length_z
+    return out
+
+
+def jump(
+    unified: np.ndarray, state: np.ndarray, mask: np.ndarray, cfg: CleaningConfig
+) -> str | None:
+    """Why an episode's unified actions (T, 14) or states (T, 14) jump, or None."""
+    from abot_core.kinematics import delta_eef
+
+    for arm, o in (("left", 0), ("right", 7)):
+        if not mask[o : o + 3].any():
+            continue
+        moved = np.zeros((0, 6))
+        if len(state) > 1:
+            moved = delta_eef(state[:, o : o + 3], state[:, o + 3 : o + 6], repr="rotvec")
+        checks = [
+            (
+                "action translation",
+                np.linalg.norm(unified[:, o : o + 3], axis=1),
+                cfg.max_step_m,
+                "m",
+            ),
+            (
+                "action rotation",
+                np.linalg.norm(unified[:, o + 3 : o + 6], axis=1),
+                cfg.max_step_rad,
+                "rad",
+            ),
+            ("state translation", np.linalg.norm(moved[:, :3], axis=1), cfg.max_step_m, "m"),
+            ("state rotation", np.linalg.norm(moved[:, 3:], axis=1), cfg.max_step_rad, "rad"),
+        ]
+        for what, size, limit, unit in checks:
+            bad = np.flatnonzero(size > limit)
+            if len(bad):
+                i = bad[0]
+                return f"{arm} {what} {size[i]:.3g} {unit} at step {i} (limit {limit} {unit})"
+    return None
+
+
+def timestamp_problem(
+    timestamps: np.ndarray,
+    fps: float,
+    length: int,
+    video_seconds: dict[str, float],
+    cfg: CleaningConfig,
+) -> str | None:
+    """Why an episode's timestamps or video segments disagree with its fps, or None."""
+    dt = np.diff(np.asarray(timestamps, dtype=np.float64))
+    if len(dt):
+        err = np.abs(dt * fps - 1.0)
+        i = int(np.argmax(err))
+        if err[i] > cfg.max_timestamp_error:
+            return f"step {i} lasts {dt[i]:.4g} s, expected {1 / fps:.4g} s at {fps} fps"
+    for key, seconds in video_seconds.items():
+        off = abs(seconds * fps - length)
+        if off > cfg.max_video_error_frames:
+            return (
+                f"video {key} lasts {seconds:.3f} s = {seconds * fps:.1f} frames for {length} rows"
+            )
+    return None
+
+
+# --- report -----------------------------------------------------------------------------------
+
+
+@dataclass
+class _Counts:
+    kept: int = 0
+    dropped: int = 0
+    frames_kept: int = 0
+    frames_dropped: int = 0
+    dropped_by: Counter[str] = field(default_factory=Counter)
+    refined_by: Counter[str] = field(default_factory=Counter)
+
+
+class Report:
+    """Kept, dropped and refined episodes per dataset and reason, plus one record per episode."""
+
+    def __init__(self) -> None:
+        self._counts: dict[str, _Counts] = {}
+        self.episodes: list[dict[str, Any]] = []
+        self.refused: dict[str, str] = {}
+
+    def add(
+        self,
+        dataset: str,
+        episode: int,
+        frames: int,
+        dropped: list[str],
+        refined: list[str],
+        details: list[str],
+    ) -> None:
+        """Records one episode's verdict."""
+        c = self._counts.setdefault(dataset, _Counts())
+        if dropped:
+            c.dropped += 1
+            c.frames_dropped += frames
+        else:
+            c.kept += 1
+            c.frames_kept += frames
+        c.dropped_by.update(set(dropped))
+        c.refined_by.update(set(refined))
+        self.episodes.append(
+            {
+                "dataset": dataset,
+                "episode_index": episode,
+                "frames": frames,
+                "kept": not dropped,
+                "dropped": sorted(set(dropped)),
+                "refined": sorted(set(refined)),
+                "details": details,
+            }
+        )
+
+    def refuse(self, dataset: str, message: str) -> None:
+        """Records a source refused as a whole (reason ``ambiguous_spec``)."""
+        self.refused[dataset] = message
+
+    def to_dict(self) -> dict[str, Any]:
+        """The report as JSON-ready data."""
+        return {
+            "datasets": {
+                name: {
+                    "kept": c.kept,
+                    "dropped": c.dropped,
+                    "frames_kept": c.frames_kept,
+                    "frames_dropped": c.frames_dropped,
+                    "dropped_by": dict(sorted(c.dropped_by.items())),
+                    "refined_by": dict(sorted(c.refined_by.items())),
+                }
+                for name, c in self._counts.items()
+            },
+            "refused": {
+                name: {"reason": AMBIGUOUS_SPEC, "message": m} for name, m in self.refused.items()
+            },
+            "episodes": self.episodes,
+        }
+
+    def save(self, path: Path) -> None:
+        """Writes :meth:`to_dict` as JSON."""
+        path.write_text(json.dumps(self.to_dict(), indent=1))
+
+    def table(self) -> str:
+        """A plain-text table: one row per dataset and outcome/reason."""
+        rows = [("dataset", "outcome", "reason", "episodes")]
+        for name, c in self._counts.items():
+            rows.append((name, "kept", "", str(c.kept)))
+            rows += [(name, "dropped", r, str(n)) for r, n in sorted(c.dropped_by.items())]
+            rows += [(name, "refined", r, str(n)) for r, n in sorted(c.refined_by.items())]
+        rows += [(name, "refused", AMBIGUOUS_SPEC, "all") for name in self.refused]
+        widths = [max(len(r[i]) for r in rows) for i in range(4)]
+        return "\n".join(
+            "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows
+        )

@@ -1,0 +1,525 @@
+"""LeRobot sources → one UniACT dataset (LeRobot v3.0, written by lerobot's own writer).
+
+Two phases, both restartable:
+
+1. *Staging*, parallel over episodes: each episode's native actions and states become unified
+   actions (T, 14), unified states (T, 14) and the action mask, and the cleaning rules run. The
+   result goes to ``OUT.partial/staging/<source>/<episode>.npz`` through a rename, so a killed
+   run leaves whole files only and a rerun skips what is there.
+2. *Writing*: the kept episodes, in source and episode order, go through lerobot's writer into
+   ``OUT.partial/dataset``, then meta files (sources, statistics, cleaning report, subtasks)
+   are added and the folder is renamed to ``OUT``. A killed write is redone from the staging
+   files; ``OUT`` appears only complete.
+
+Sources are read with pyarrow and never written to.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from abot.data import cleaning as cl
+from abot.data.cleaning import CleaningConfig, Report, Translate
+from abot.data.lerobot_io import (
+    DatasetFormatError,
+    EpisodeReader,
+    Episodes,
+    fixed_list,
+    read_episodes,
+    read_tasks,
+)
+from abot.data.source import Source, SourceError
+from abot.data.stats import GroupStats
+from abot_core.codec import to_unified, unified_state
+
+# Columns of a UniACT dataset.
+ACTION = "action"
+STATE = "observation.state"
+ACTION_MASK = "action_mask"
+CAMERA_MASK = "camera_mask"
+DATASET_INDEX = "dataset_index"
+EMBODIMENT_INDEX = "embodiment_index"
+SOURCE_EPISODE = "source_episode_index"
+SUBTASK_INDEX = "subtask_index"
+IMAGE_PREFIX = "observation.images."
+# Meta files added to lerobot's.
+META_SOURCES = "meta/abot_sources.json"
+META_STATS = "meta/abot_stats.json"
+META_REPORT = "meta/abot_cleaning_report.json"
+INVALID_VALUES = "invalid_values"
+
+
+class ConversionError(ValueError):
+    """A conversion that cannot start or finish (the message says why)."""
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What every staging job needs about its source (picklable, no open files)."""
+
+    index: int
+    source: Source
+    info: dict[str, Any]
+    episodes: Episodes
+    length_outlier: np.ndarray  # (E,) bool
+    subtasks: dict[int, list[tuple[int, int, str]]]
+
+
+def convert(
+    sources: Sequence[Source],
+    out: str | Path,
+    *,
+    cleaning: CleaningConfig | None = None,
+    translate: Translate | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> Report:
+    """Converts ``sources`` into one UniACT dataset at ``out``.
+
+    Args:
+        sources: the sources, with distinct names.
+        out: the output folder; must not exist (a ``OUT.partial`` folder from a killed run of
+            the same conversion is resumed).
+        cleaning: thresholds of the cleaning rules.
+        translate: hook for non-English instructions (default: drop and report).
+        workers: staging processes (default: CPU count; 1 stages in this process).
+        progress: print a progress bar and the summary table.
+
+    Returns:
+        The cleaning report (also saved in the output's meta).
+
+    Raises:
+        ConversionError: ``out`` exists or lies inside a source, duplicate names, mismatched
+            camera shapes, a different conversion's partial output, or no episode left.
+        SourceError: a source whose columns or spec do not fit (nothing is written).
+    """
+    cfg = cleaning or CleaningConfig()
+    out = Path(out).resolve()
+    partial = out.with_name(out.name + ".partial")
+    if out.exists():
+        raise ConversionError(f"{out} already exists; choose another --out or remove it")
+    names = [s.name for s in sources]
+    if not sources or len(set(names)) != len(names):
+        raise ConversionError(f"need at least one source and distinct dataset names, got {names}")
+    for s in sources:
+        if out.is_relative_to(s.root) or s.root.is_relative_to(out):
+            raise ConversionError(f"--out {out} overlaps source {s.name!r} at {s.root}")
+    report = Report()
+    plans, refused = [], []
+    for i, s in enumerate(sources):
+        try:
+            plans.append(_plan(i, s, cfg))
+        except (SourceError, DatasetFormatError) as e:
+            report.refuse(s.name, str(e))
+            refused.append(f"  {s.name}: {e}")
+    if refused:
+        raise SourceError("refused (nothing was written):\n" + "\n".join(refused))
+    cameras = _camera_layout(plans)
+    fps = float(plans[0].info["fps"])
+    _claim(partial, plans, cfg, cameras)
+
+    verdicts = _instruction_verdicts(plans, cfg, translate)
+    jobs = [
+        (p, pos, partial / "staging" / f"{p.index:03d}" / f"{int(p.episodes.index[pos]):06d}.npz")
+        for p in plans
+        for pos in range(len(p.episodes.index))
+    ]
+    todo = [j for j in jobs if not j[2].is_file()]
+    t0 = time.perf_counter()
+    for _ in _progress(_stage_all(todo, cfg, workers), len(todo), "staging", progress):
+        pass
+    staged = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    frames = _write(partial, plans, jobs, verdicts, cameras, fps, cfg, report, progress)
+    written = time.perf_counter() - t0
+    if frames == 0:
+        raise ConversionError(
+            f"no episode survived cleaning; see {partial / 'dataset' / META_REPORT}"
+        )
+    os.replace(partial / "dataset", out)
+    shutil.rmtree(partial)
+    if progress:
+        print(report.table())
+        print(
+            f"wrote {out}: {frames} frames; staging {staged:.1f} s, writing {written:.1f} s "
+            f"({frames / max(written + staged, 1e-9):.0f} frames/s)",
+            file=sys.stderr,
+        )
+    return report
+
+
+# --- planning ---------------------------------------------------------------------------------
+
+
+def _plan(index: int, source: Source, cfg: CleaningConfig) -> _Plan:
+    info = source.check()
+    episodes = read_episodes(source.root, info)
+    subtasks = _read_subtasks(source, episodes) if source.subtasks else {}
+    return _Plan(index, source, info, episodes, cl.length_outliers(episodes.length, cfg), subtasks)
+
+
+def _read_subtasks(source: Source, episodes: Episodes) -> dict[int, list[tuple[int, int, str]]]:
+    path = source.root / str(source.subtasks)
+    lengths = dict(zip(episodes.index.tolist(), episodes.length.tolist(), strict=True))
+    out: dict[int, list[tuple[int, int, str]]] = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+            ep, a, b, text = (
+                int(d["episode_index"]),
+                int(d["start"]),
+                int(d["end"]),
+                str(d["instruction"]),
+            )
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+            raise SourceError(
+                f"{path}:{n}: expected episode_index, start, end, instruction ({e})"
+            ) from e
+        if ep not in lengths or not 0 <= a < b <= lengths[ep]:
+            raise SourceError(
+                f"{path}:{n}: frames [{a}, {b}) outside episode {ep} "
+                f"({lengths.get(ep, 'missing')} frames)"
+            )
+        out.setdefault(ep, []).append((a, b, text))
+    for ep, spans in out.items():
+        spans.sort()
+        for (_, b0, _), (a1, _, _) in zip(spans, spans[1:], strict=False):
+            if a1 < b0:
+                raise SourceError(f"{path}: overlapping subtasks in episode {ep} at frame {a1}")
+    return out
+
+
+def _camera_layout(plans: list[_Plan]) -> dict[str, list[int]]:
+    """UniACT camera name → (H, W, 3), checked equal across sources."""
+    layout: dict[str, tuple[list[int], str]] = {}
+    for p in plans:
+        for key, cam in p.source.cameras.items():
+            shape = list(p.info["features"][key]["shape"])
+            if cam in layout and layout[cam][0] != shape:
+                raise ConversionError(
+                    f"camera {cam!r}: {layout[cam][1]} stores {layout[cam][0]}, "
+                    f"{p.source.name} stores {shape}; convert them separately or map them "
+                    "to different camera names"
+                )
+            layout.setdefault(cam, (shape, p.source.name))
+    return {cam: shape for cam, (shape, _) in sorted(layout.items())}
+
+
+def _fingerprint(
+    plans: list[_Plan], cfg: CleaningConfig, cameras: dict[str, list[int]]
+) -> dict[str, Any]:
+    return {
+        "sources": [
+            {
+                "name": p.source.name,
+                "root": str(p.source.root),
+                "embodiment": p.source.embodiment,
+                "spec": p.source.spec.to_dict(),
+                "episodes": len(p.episodes.index),
+                "cameras": dict(p.source.cameras),
+            }
+            for p in plans
+        ],
+        "cleaning": asdict(cfg),
+        "cameras": cameras,
+    }
+
+
+def _claim(
+    partial: Path, plans: list[_Plan], cfg: CleaningConfig, cameras: dict[str, list[int]]
+) -> None:
+    """Creates ``partial`` or checks that it belongs to this same conversion."""
+    plan_file = partial / "plan.json"
+    fingerprint = json.loads(json.dumps(_fingerprint(plans, cfg, cameras)))
+    if partial.exists():
+        try:
+            old = json.loads(plan_file.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = None
+        if old != fingerprint:
+            raise ConversionError(
+                f"{partial} holds a different or unreadable conversion; remove it to start over"
+            )
+        return
+    (partial / "staging").mkdir(parents=True)
+    tmp = plan_file.with_suffix(".tmp")
+    tmp.write_text(json.dumps(fingerprint, indent=1))
+    os.replace(tmp, plan_file)
+
+
+def _instruction_verdicts(
+    plans: list[_Plan], cfg: CleaningConfig, translate: Translate | None
+) -> dict[tuple[int, str], cl.InstructionVerdict]:
+    out = {}
+    for p in plans:
+        texts = set(read_tasks(p.source.root).values())
+        texts |= {t for spans in p.subtasks.values() for _, _, t in spans}
+        for t in sorted(texts):
+            out[p.index, t] = cl.check_instruction(t, cfg, translate)
+    return out
+
+
+# --- staging ----------------------------------------------------------------------------------
+
+_readers: dict[Path, EpisodeReader] = {}
+
+
+def _reader(plan: _Plan) -> EpisodeReader:
+    r = _readers.get(plan.source.root)
+    if r is None:
+        _readers.clear()
+        r = _readers[plan.source.root] = EpisodeReader(plan.source.root, plan.info, plan.episodes)
+    return r
+
+
+def _stage(job: tuple[_Plan, int, Path], cfg: CleaningConfig) -> Path:
+    """Converts and checks one episode and writes its staging file (atomically)."""
+    plan, pos, path = job
+    s, reader = plan.source, _reader(plan)
+    rows = reader.rows(pos, [s.action_key, s.state_key, "timestamp", "task_index"])
+    actions, states = fixed_list(rows, s.action_key), fixed_list(rows, s.state_key)
+    length = len(actions)
+    dropped, details = [], []
+    unified = np.zeros((length, 14))
+    ustate = np.zeros((length, 14))
+    mask = s.spec.mask
+    try:
+        unified, mask = to_unified(actions, states, s.spec)
+        ustate = unified_state(states, s.spec)
+    except ValueError as e:
+        dropped.append(INVALID_VALUES)
+        details.append(f"{INVALID_VALUES}: {e}")
+    if plan.length_outlier[pos]:
+        dropped.append(cl.ABNORMAL_LENGTH)
+        med = np.median(plan.episodes.length)
+        details.append(f"{cl.ABNORMAL_LENGTH}: {length} frames, dataset median {med:g}")
+    if not dropped and (why := cl.jump(unified, ustate, mask, cfg)) is not None:
+        dropped.append(cl.ACTION_JUMP)
+        details.append(f"{cl.ACTION_JUMP}: {why}")
+    fps = float(plan.info["fps"])
+    stamps = fixed_list(rows, "timestamp")[:, 0]
+    why = cl.timestamp_problem(stamps, fps, length, plan.episodes.video_seconds(pos), cfg)
+    if why is not None:
+        dropped.append(cl.TIMESTAMP_MISMATCH)
+        details.append(f"{cl.TIMESTAMP_MISMATCH}: {why}")
+    if not dropped:
+        at = cl.sample_positions(length, cfg)
+        for key in s.cameras:
+            found = cl.check_frames(reader.images(pos, key, at), cfg)
+            if found is not None:
+                dropped.append(found[0])
+                details.append(f"{found[0]}: {key}: {found[1]}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(
+        tmp,
+        unified=unified,
+        state=ustate,
+        mask=mask,
+        task_index=fixed_list(rows, "task_index", np.int64)[:, 0],
+        verdict=np.array(json.dumps({"dropped": dropped, "details": details})),
+    )
+    os.replace(tmp, path)
+    return path
+
+
+def _stage_chunk(jobs: list[tuple[_Plan, int, Path]], cfg: CleaningConfig) -> int:
+    for job in jobs:
+        _stage(job, cfg)
+    return len(jobs)
+
+
+def _stage_all(
+    jobs: list[tuple[_Plan, int, Path]], cfg: CleaningConfig, workers: int | None
+) -> Iterator[int]:
+    """Stages ``jobs``, yielding once per episode done."""
+    workers = workers or os.cpu_count() or 1
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            _stage(job, cfg)
+            yield 1
+        return
+    # Consecutive episodes share data files, so each process gets runs of them. Spawned
+    # processes import no torch and inherit no rayon pool.
+    size = max(1, min(32, len(jobs) // (4 * workers)))
+    chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        for n in pool.map(_stage_chunk, chunks, [cfg] * len(chunks)):
+            yield from [1] * n
+
+
+# --- writing ----------------------------------------------------------------------------------
+
+
+def _features(cameras: dict[str, list[int]]) -> dict[str, dict[str, Any]]:
+    feats: dict[str, dict[str, Any]] = {
+        ACTION: {"dtype": "float64", "shape": (14,), "names": None},
+        STATE: {"dtype": "float64", "shape": (14,), "names": None},
+        ACTION_MASK: {"dtype": "bool", "shape": (14,), "names": None},
+        CAMERA_MASK: {
+            "dtype": "bool",
+            "shape": (max(1, len(cameras)),),
+            "names": list(cameras) or None,
+        },
+        DATASET_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
+        EMBODIMENT_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
+        SOURCE_EPISODE: {"dtype": "int64", "shape": (1,), "names": None},
+        SUBTASK_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
+    }
+    for cam, shape in cameras.items():
+        feats[IMAGE_PREFIX + cam] = {
+            "dtype": "image",
+            "shape": tuple(shape),
+            "names": ["height", "width", "channel"],
+        }
+    return feats
+
+
+def _write(
+    partial: Path,
+    plans: list[_Plan],
+    jobs: list[tuple[_Plan, int, Path]],
+    verdicts: dict[tuple[int, str], cl.InstructionVerdict],
+    cameras: dict[str, list[int]],
+    fps: float,
+    cfg: CleaningConfig,
+    report: Report,
+    progress: bool,
+) -> int:
+    import datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    datasets.disable_progress_bars()
+    root = partial / "dataset"
+    if root.exists():
+        shutil.rmtree(root)
+    ds = LeRobotDataset.create(
+        repo_id=f"abot/{partial.name.removesuffix('.partial')}",
+        fps=int(round(fps)),
+        features=_features(cameras),
+        root=root,
+        use_videos=False,
+        image_writer_threads=4 if cameras else 0,
+    )
+    embodiments = sorted({p.source.embodiment for p in plans})
+    stats = GroupStats()
+    subtask_table: dict[str, int] = {}
+    frames = 0
+    blank = {cam: np.zeros(shape, dtype=np.uint8) for cam, shape in cameras.items()}
+    for plan, pos, path in _progress(iter(jobs), len(jobs), "writing", progress):
+        s = plan.source
+        ep = int(plan.episodes.index[pos])
+        with np.load(path) as z:
+            unified, ustate, mask = z["unified"], z["state"], z["mask"]
+            task_index = z["task_index"]
+            verdict = json.loads(str(z["verdict"]))
+        tasks = read_tasks_cached(s.root)
+        dropped, details = list(verdict["dropped"]), list(verdict["details"])
+        refined = [cl.EXCLUDED_CAMERA] if s.exclude_cameras else []
+        for ti in sorted(set(task_index.tolist())):
+            v = verdicts[plan.index, tasks[ti]]
+            dropped += v.dropped
+            refined += v.refined
+            if v.dropped:
+                details.append(f"{v.dropped[0]}: {v.detail}")
+        length = len(unified)
+        sub = np.full(length, -1, dtype=np.int64)
+        for a, b, text in plan.subtasks.get(ep, []):
+            v = verdicts[plan.index, text]
+            if v.text is None:
+                refined.append(cl.SUBTASK_DROPPED)
+                details.append(
+                    f"{cl.SUBTASK_DROPPED}: frames [{a}, {b}): {v.dropped[0]} {v.detail}"
+                )
+                continue
+            sub[a:b] = subtask_table.setdefault(v.text, len(subtask_table))
+        report.add(s.name, ep, length, dropped, refined, details)
+        if dropped:
+            continue
+        instruction = {ti: verdicts[plan.index, tasks[ti]].text for ti in set(task_index.tolist())}
+        reader = _reader(plan)
+        images = {cam: reader.images(pos, key, np.arange(length)) for key, cam in s.cameras.items()}
+        cam_mask = np.array([cam in images for cam in cameras] or [False])
+        emb = embodiments.index(s.embodiment)
+        for t in range(length):
+            frame: dict[str, Any] = {
+                ACTION: unified[t],
+                STATE: ustate[t],
+                ACTION_MASK: mask,
+                CAMERA_MASK: cam_mask,
+                DATASET_INDEX: np.array([plan.index]),
+                EMBODIMENT_INDEX: np.array([emb]),
+                SOURCE_EPISODE: np.array([ep]),
+                SUBTASK_INDEX: sub[t : t + 1],
+                "task": instruction[int(task_index[t])],
+            }
+            for cam in cameras:
+                frame[IMAGE_PREFIX + cam] = images[cam][t] if cam in images else blank[cam]
+            ds.add_frame(frame)
+        with warnings.catch_warnings():
+            # lerobot's own per-episode stats histogram the boolean mask columns as uint8.
+            warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
+            ds.save_episode()
+        stats.add(s.name, s.embodiment, unified, ustate, mask)
+        frames += length
+    ds.finalize()
+    if frames:
+        meta = {
+            "format": "uniact-1",
+            "fps": fps,
+            "datasets": [
+                {
+                    "index": p.index,
+                    "name": p.source.name,
+                    "embodiment": p.source.embodiment,
+                    "root": str(p.source.root),
+                    "fps": float(p.info["fps"]),
+                    "spec": p.source.spec.to_dict(),
+                    "cameras": dict(p.source.cameras),
+                    "exclude_cameras": list(p.source.exclude_cameras),
+                }
+                for p in plans
+            ],
+            "embodiments": embodiments,
+            "cameras": list(cameras),
+            "subtasks": list(subtask_table),
+            "cleaning": asdict(cfg),
+        }
+        (root / META_SOURCES).write_text(json.dumps(meta, indent=1))
+        stats.save(root / META_STATS)
+    report.save(root / META_REPORT)
+    return frames
+
+
+_task_cache: dict[Path, dict[int, str]] = {}
+
+
+def read_tasks_cached(root: Path) -> dict[int, str]:
+    if root not in _task_cache:
+        _task_cache[root] = read_tasks(root)
+    return _task_cache[root]
+
+
+def _progress(it: Iterator[Any], total: int, what: str, show: bool) -> Iterator[Any]:
+    if not show:
+        yield from it
+        return
+    from tqdm import tqdm
+
+    yield from tqdm(it, total=total, desc=what, unit="ep", file=sys.stderr)

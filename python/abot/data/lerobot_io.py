@@ -1,0 +1,227 @@
+"""Reading LeRobot v3.0 dataset roots with pyarrow, and lerobot's own writer.
+
+Reads go straight to the parquet files (one pass per column, no per-item Python work); lerobot
+itself is imported only to write datasets and in the parity tests, lazily, because it pulls in
+torch.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+# lerobot asks the hub for anything it cannot find locally; nothing here may go online.
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+class DatasetFormatError(ValueError):
+    """A dataset root that is not a readable LeRobot v3.0 dataset (the message says why)."""
+
+
+def conversion_command(root: Path) -> str:
+    """The offline command that converts a LeRobot v2.x root in place to v3.0."""
+    root = root.resolve()
+    return (
+        "python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 "
+        f"--repo-id={root.name} --root={root.parent} --push-to-hub=false"
+    )
+
+
+def read_info(root: Path) -> dict[str, Any]:
+    """``meta/info.json`` of a v3.0 root.
+
+    Raises:
+        DatasetFormatError: no info.json, unreadable JSON, or a v2.x dataset (with the exact
+            offline conversion command).
+    """
+    path = root / "meta" / "info.json"
+    if not path.is_file():
+        raise DatasetFormatError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+    try:
+        info: dict[str, Any] = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetFormatError(f"{path}: unreadable ({e})") from e
+    version = str(info.get("codebase_version", ""))
+    if version.startswith(("v1", "v2")) or (root / "meta" / "episodes.jsonl").is_file():
+        raise DatasetFormatError(
+            f"{root}: LeRobot {version or 'v2.x'} dataset; only v3.0 is read. Convert it offline "
+            f"(it rewrites the root, so copy it first if you need the original):\n  "
+            f"{conversion_command(root)}"
+        )
+    if version != "v3.0":
+        raise DatasetFormatError(f"{root}: codebase_version {version!r}, expected 'v3.0'")
+    return info
+
+
+def _files(root: Path, sub: str) -> list[Path]:
+    files = sorted((root / sub).glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise DatasetFormatError(f"{root}: no parquet files under {sub}/")
+    return files
+
+
+def read_columns(root: Path, columns: list[str]) -> pa.Table:
+    """The given columns of every frame, in global ``index`` order (all data files)."""
+    cols = list(dict.fromkeys([*columns, "index"]))
+    try:
+        table = pa.concat_tables(pq.read_table(f, columns=cols) for f in _files(root, "data"))
+    except (pa.ArrowInvalid, KeyError) as e:
+        raise DatasetFormatError(f"{root}: cannot read columns {columns}: {e}") from e
+    order = pc.sort_indices(table["index"])
+    return table.take(order)
+
+
+def fixed_list(table: pa.Table, column: str, dtype: type = np.float64) -> np.ndarray:
+    """A fixed-size-list column as an (N, width) array (scalars as (N, 1))."""
+    col = table[column].combine_chunks()
+    if pa.types.is_fixed_size_list(col.type):
+        width = col.type.list_size
+        values = col.flatten().to_numpy(zero_copy_only=False)
+        return np.asarray(values, dtype=dtype).reshape(len(col), width)
+    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=dtype).reshape(len(col), 1)
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """Per-episode metadata in episode order."""
+
+    index: np.ndarray  # (E,) int64
+    start: np.ndarray  # (E,) int64, global frame index of the first frame
+    length: np.ndarray  # (E,) int64
+    data_file: list[Path]  # the parquet file holding each episode's rows
+    # Per video key: (E,) file and (E,) [from, to) seconds of each episode's segment.
+    video_file: dict[str, list[Path]]
+    video_span: dict[str, np.ndarray]  # (E, 2)
+
+    def video_seconds(self, pos: int) -> dict[str, float]:
+        """Durations of episode ``pos``'s video segments per key."""
+        return {k: float(v[pos, 1] - v[pos, 0]) for k, v in self.video_span.items()}
+
+
+def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
+    """The episode table of ``meta/episodes``."""
+    table = pa.concat_tables(pq.read_table(f) for f in _files(root, "meta/episodes"))
+    table = table.take(pc.sort_indices(table["episode_index"]))
+    cols = table.to_pydict()
+
+    def path(template: str, chunk: list[int], file: list[int], **kw: str) -> list[Path]:
+        return [
+            root / template.format(chunk_index=c, file_index=f, **kw)
+            for c, f in zip(chunk, file, strict=True)
+        ]
+
+    video_file, video_span = {}, {}
+    for key, feat in info["features"].items():
+        if feat.get("dtype") == "video":
+            v = f"videos/{key}/"
+            video_file[key] = path(
+                info["video_path"], cols[v + "chunk_index"], cols[v + "file_index"], video_key=key
+            )
+            video_span[key] = np.column_stack(
+                [cols[v + "from_timestamp"], cols[v + "to_timestamp"]]
+            )
+    start = np.asarray(cols["dataset_from_index"], dtype=np.int64)
+    return Episodes(
+        index=np.asarray(cols["episode_index"], dtype=np.int64),
+        start=start,
+        length=np.asarray(cols["dataset_to_index"], dtype=np.int64) - start,
+        data_file=path(info["data_path"], cols["data/chunk_index"], cols["data/file_index"]),
+        video_file=video_file,
+        video_span=video_span,
+    )
+
+
+class EpisodeReader:
+    """Reads one episode's rows at a time, keeping the last data file in memory (episodes are
+    read in order, many per file)."""
+
+    def __init__(self, root: Path, info: dict[str, Any], episodes: Episodes) -> None:
+        self.root, self.info, self.episodes = root, info, episodes
+        self._cached: tuple[Path, tuple[str, ...], pa.Table] | None = None
+
+    def rows(self, pos: int, columns: list[str]) -> pa.Table:
+        """The given columns of episode ``pos`` (its position in ``episodes``), in frame order."""
+        path = self.episodes.data_file[pos]
+        cols = tuple(dict.fromkeys([*columns, "episode_index", "frame_index"]))
+        if self._cached is None or self._cached[:2] != (path, cols):
+            try:
+                self._cached = (path, cols, pq.read_table(path, columns=list(cols)))
+            except (OSError, pa.ArrowInvalid, KeyError) as e:
+                raise DatasetFormatError(f"{path}: cannot read columns {list(cols)}: {e}") from e
+        table = self._cached[2]
+        ep = int(self.episodes.index[pos])
+        rows = table.filter(pc.equal(table["episode_index"], ep))
+        rows = rows.take(pc.sort_indices(rows["frame_index"]))
+        if rows.num_rows != self.episodes.length[pos]:
+            raise DatasetFormatError(
+                f"{path}: episode {ep} has {rows.num_rows} rows, meta/episodes says "
+                f"{self.episodes.length[pos]}"
+            )
+        return rows
+
+    def images(self, pos: int, key: str, frames: np.ndarray) -> list[np.ndarray]:
+        """Frames ``frames`` (positions within the episode) of camera ``key`` as (H, W, 3)
+        uint8 arrays, from PNG bytes in the parquet rows or from the episode's video segment."""
+        if self.info["features"][key]["dtype"] == "video":
+            return self._video_frames(pos, key, frames)
+        col = self.rows(pos, [key])[key].combine_chunks()
+        data = col.field("bytes")
+        return [decode_png(data[int(i)].as_py()) for i in frames]
+
+    def _video_frames(self, pos: int, key: str, frames: np.ndarray) -> list[np.ndarray]:
+        import av
+
+        fps = float(self.info["fps"])
+        t0 = float(self.episodes.video_span[key][pos, 0])
+        want = {int(i): t0 + int(i) / fps for i in frames}
+        got: dict[int, np.ndarray] = {}
+        with av.open(str(self.episodes.video_file[key][pos])) as container:
+            stream = container.streams.video[0]
+            container.seek(
+                int(t0 / stream.time_base), stream=stream, any_frame=False, backward=True
+            )
+            for frame in container.decode(stream):
+                t = float(frame.pts * stream.time_base)
+                for i, ti in want.items():
+                    if i not in got and abs(t - ti) < 0.5 / fps:
+                        got[i] = frame.to_ndarray(format="rgb24")
+                if t > max(want.values()) + 1 / fps:
+                    break
+        missing = sorted(set(want) - set(got))
+        if missing:
+            raise DatasetFormatError(
+                f"{self.episodes.video_file[key][pos]}: no video frame for episode "
+                f"{self.episodes.index[pos]} frame {missing[0]} of {key}"
+            )
+        return [got[int(i)] for i in frames]
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    """An (H, W, 3) uint8 array from encoded image bytes."""
+    import io
+
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as img:
+        return np.asarray(img.convert("RGB"))
+
+
+def read_tasks(root: Path) -> dict[int, str]:
+    """task_index → task text, from ``meta/tasks.parquet``."""
+    table = pq.read_table(root / "meta" / "tasks.parquet")
+    names = table.column_names
+    # lerobot stores the task text as the pandas index column.
+    text_col = next((n for n in names if n not in ("task_index",)), None)
+    if text_col is None:
+        raise DatasetFormatError(f"{root}: meta/tasks.parquet has no task text column")
+    return dict(
+        zip(table["task_index"].to_pylist(), map(str, table[text_col].to_pylist()), strict=True)
+    )

@@ -1,0 +1,287 @@
+"""Chunked loading of UniACT datasets (and of raw LeRobot sources, for checking).
+
+Every column is read once with pyarrow into memory; an item is then a few array gathers, and a
+batch (``__getitems__``, which torch's DataLoader calls with a whole batch of indices) is the
+same gathers vectorised. Images stay PNG bytes until an item asks for them.
+
+Items of :class:`UniActDataset` (batches add a leading B):
+
+    observation.images.<cam>  (3, H, W) uint8, per camera of the dataset
+    camera_mask               (C,) bool, which views are real (missing ones are black)
+    instruction               str, the episode's task; subtask: str ("" where none)
+    observation.state         (14,) float32, normalised
+    action                    (H, 14) float32, normalised unified actions
+    action_mask               (H, 14) bool: False for padded dims and steps past the end
+    embodiment_id, dataset_id int64
+
+Steps past an episode's end are zero-motion deltas with the gripper held at its last command.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from abot.data import convert as names
+from abot.data.lerobot_io import decode_png, fixed_list, read_columns, read_info, read_tasks
+from abot.data.stats import load_stats
+from abot_core.codec import normalize
+
+Mode = Literal["min_max", "quantile", "mean_std"]
+Level = Literal["dataset", "embodiment", "overall"]
+
+INSTRUCTION = "instruction"
+SUBTASK = "subtask"
+EMBODIMENT_ID = "embodiment_id"
+DATASET_ID = "dataset_id"
+
+
+def _episode_ends(episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame, the global index of its episode's first frame and one past its last (frames
+    sorted by index, episodes contiguous)."""
+    n = len(episode)
+    change = np.flatnonzero(np.diff(episode)) + 1
+    starts = np.concatenate([[0], change])
+    stops = np.concatenate([change, [n]])
+    seg = np.repeat(np.arange(len(starts)), stops - starts)
+    return starts[seg], stops[seg]
+
+
+class _Images:
+    """PNG bytes of one image column; decoded on request."""
+
+    def __init__(self, column: pa.ChunkedArray) -> None:
+        self.data = column.combine_chunks().field("bytes")
+
+    def get(self, i: int) -> np.ndarray:
+        return decode_png(self.data[i].as_py())
+
+    def batch(self, idx: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(np.stack([self.get(int(i)) for i in idx])).permute(0, 3, 1, 2)
+
+
+class UniActDataset(Dataset):
+    """A UniACT dataset written by :func:`abot.data.convert.convert`, as chunked items.
+
+    Args:
+        root: the dataset folder.
+        horizon: H, the number of future actions per item.
+        mode: normalisation ("min_max" default, "quantile", "mean_std").
+        level: which statistics normalise a frame: its dataset's (default), its embodiment's,
+            or the overall ones.
+        cameras: camera names to return (default all; ``()`` for numbers only).
+        clip: clip quantile-normalised values to [-1, 1].
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        horizon: int = 16,
+        mode: Mode = "min_max",
+        level: Level = "dataset",
+        cameras: Sequence[str] | None = None,
+        clip: bool = False,
+    ) -> None:
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self.root = Path(root)
+        self.horizon = horizon
+        info = read_info(self.root)
+        meta_path = self.root / names.META_SOURCES
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{self.root}: no {names.META_SOURCES}; not a UniACT dataset")
+        import json
+
+        self.meta = json.loads(meta_path.read_text())
+        all_cams = list(self.meta["cameras"])
+        self.cameras = all_cams if cameras is None else list(cameras)
+        unknown = set(self.cameras) - set(all_cams)
+        if unknown:
+            raise ValueError(f"cameras {sorted(unknown)} not in the dataset; it has {all_cams}")
+        self.fps = float(info["fps"])
+        img_cols = [names.IMAGE_PREFIX + c for c in self.cameras]
+        table = read_columns(
+            self.root,
+            [
+                names.ACTION,
+                names.STATE,
+                names.ACTION_MASK,
+                names.CAMERA_MASK,
+                names.DATASET_INDEX,
+                names.EMBODIMENT_INDEX,
+                names.SUBTASK_INDEX,
+                "episode_index",
+                "task_index",
+                *img_cols,
+            ],
+        )
+        action = fixed_list(table, names.ACTION)  # (N, 14)
+        state = fixed_list(table, names.STATE)
+        self.mask = fixed_list(table, names.ACTION_MASK, bool)
+        self.camera_mask = fixed_list(table, names.CAMERA_MASK, bool)
+        cam_pos = [all_cams.index(c) for c in self.cameras]
+        self.camera_mask = self.camera_mask[:, cam_pos] if all_cams else self.camera_mask[:, :0]
+        self.dataset = fixed_list(table, names.DATASET_INDEX, np.int64)[:, 0]
+        self.embodiment = fixed_list(table, names.EMBODIMENT_INDEX, np.int64)[:, 0]
+        self.subtask = fixed_list(table, names.SUBTASK_INDEX, np.int64)[:, 0]
+        self.task = fixed_list(table, "task_index", np.int64)[:, 0]
+        self.episode = fixed_list(table, "episode_index", np.int64)[:, 0]
+        self.start, self.stop = _episode_ends(self.episode)
+        self.tasks = read_tasks(self.root)
+        self.subtasks = list(self.meta["subtasks"])
+        self.images = {
+            c: _Images(table[col]) for c, col in zip(self.cameras, img_cols, strict=True)
+        }
+
+        stats = load_stats(self.root)
+        ds_names = [d["name"] for d in self.meta["datasets"]]
+        embodiments = list(self.meta["embodiments"])
+        # Held-gripper pad rows: zero motion, the gripper of the episode's last action.
+        pad = np.zeros_like(action)
+        last = self.stop - 1
+        pad[:, 6], pad[:, 13] = action[last, 6], action[last, 13]
+        self.action = np.zeros(action.shape, dtype=np.float32)
+        self.state = np.zeros(state.shape, dtype=np.float32)
+        self.pad = np.zeros(action.shape, dtype=np.float32)
+        for d in np.unique(self.dataset):
+            rows = self.dataset == d
+            name = ds_names[int(d)]
+            if level == "dataset":
+                group = stats["datasets"][name]
+            elif level == "embodiment":
+                group = stats["embodiments"][embodiments[int(self.embodiment[rows][0])]]
+            elif level == "overall":
+                group = stats["overall"]
+            else:
+                raise ValueError(f"level must be dataset, embodiment or overall, got {level!r}")
+            m = self.mask[rows][0]
+            for src, dst in ((action, self.action), (pad, self.pad)):
+                dst[rows] = normalize(src[rows], group["action"], mode=mode, mask=m, clip=clip)
+            self.state[rows] = normalize(
+                state[rows], group["observation.state"], mode=mode, mask=m, clip=clip
+            )
+        self._offsets = np.arange(horizon)
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+    def _chunks(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        steps = idx[:, None] + self._offsets  # (B, H)
+        valid = steps < self.stop[idx, None]
+        steps = np.minimum(steps, self.stop[idx, None] - 1)
+        actions = np.where(valid[..., None], self.action[steps], self.pad[idx, None])
+        mask = valid[..., None] & self.mask[idx, None]
+        return actions, mask  # (B, H, 14), (B, H, 14)
+
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, Any]:
+        """A collated batch (what DataLoader asks for when a batch sampler is used)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
+            bad = int(idx[(idx < 0) | (idx >= len(self))][0])
+            raise IndexError(f"index {bad} out of range for {len(self)} frames")
+        actions, mask = self._chunks(idx)
+        batch: dict[str, Any] = {
+            names.STATE: torch.from_numpy(self.state[idx]),
+            names.ACTION: torch.from_numpy(actions),
+            names.ACTION_MASK: torch.from_numpy(mask),
+            names.CAMERA_MASK: torch.from_numpy(self.camera_mask[idx]),
+            EMBODIMENT_ID: torch.from_numpy(self.embodiment[idx]),
+            DATASET_ID: torch.from_numpy(self.dataset[idx]),
+            INSTRUCTION: [self.tasks[int(t)] for t in self.task[idx]],
+            SUBTASK: [self.subtasks[int(s)] if s >= 0 else "" for s in self.subtask[idx]],
+        }
+        for cam, images in self.images.items():
+            batch[names.IMAGE_PREFIX + cam] = images.batch(idx)
+        return batch
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        b = self.__getitems__([int(i)])
+        return {k: v[0] for k, v in b.items()}
+
+
+class RawDataset(Dataset):
+    """A LeRobot v3.0 root read with the same machinery but no conversion: native columns,
+    chunks padded as lerobot pads them (the last valid frame repeated, ``<key>_is_pad``).
+
+    Args:
+        root: the dataset root.
+        horizon: H future steps for each key of ``chunked``.
+        chunked: keys loaded as (H, ...) chunks (default: ``action``).
+        keys: other numeric keys loaded per frame (default: ``observation.state``).
+        images: image keys (PNG in parquet) returned as (3, H, W) uint8.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        horizon: int = 16,
+        chunked: Sequence[str] = ("action",),
+        keys: Sequence[str] = ("observation.state",),
+        images: Sequence[str] = (),
+    ) -> None:
+        self.root = Path(root)
+        self.horizon = horizon
+        read_info(self.root)
+        table = read_columns(self.root, [*chunked, *keys, *images, "episode_index"])
+        self.chunked = {k: fixed_list(table, k, np.float32) for k in chunked}
+        self.keys = {k: fixed_list(table, k, np.float32) for k in keys}
+        self.images = {k: _Images(table[k]) for k in images}
+        episode = fixed_list(table, "episode_index", np.int64)[:, 0]
+        self.start, self.stop = _episode_ends(episode)
+        self._offsets = np.arange(horizon)
+
+    def __len__(self) -> int:
+        return len(self.start)
+
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        idx = np.asarray(indices, dtype=np.int64)
+        steps = idx[:, None] + self._offsets
+        pad = steps >= self.stop[idx, None]
+        steps = np.minimum(steps, self.stop[idx, None] - 1)
+        out = {k: torch.from_numpy(v[idx]) for k, v in self.keys.items()}
+        for k, v in self.chunked.items():
+            out[k] = torch.from_numpy(v[steps])
+            out[f"{k}_is_pad"] = torch.from_numpy(pad)
+        for k, images in self.images.items():
+            out[k] = images.batch(idx)
+        return out
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        b = self.__getitems__([int(i)])
+        return {k: v[0] for k, v in b.items()}
+
+
+def _as_batch(batch: Any) -> Any:
+    """DataLoader collate function: ``__getitems__`` already returns a collated batch."""
+    return batch
+
+
+def make_loader(
+    dataset: UniActDataset | RawDataset,
+    batch_size: int = 32,
+    sampler: Sampler[int] | None = None,
+    num_workers: int = 0,
+    persistent_workers: bool = False,
+    drop_last: bool = False,
+) -> DataLoader:
+    """A DataLoader whose batches come from ``dataset.__getitems__`` in one vectorised call.
+
+    ``sampler`` decides which frames are drawn (see :mod:`abot.data.sampling`; default: each
+    frame once, in order). Forked workers are safe: abot_core switches its thread pool off in
+    them.
+    """
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=num_workers,
+        persistent_workers=persistent_workers and num_workers > 0,
+        collate_fn=_as_batch,
+        drop_last=drop_last,
+    )
