@@ -475,6 +475,10 @@ def _write(
         with warnings.catch_warnings():
             # lerobot's own per-episode stats histogram the boolean mask columns as uint8.
             warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
+            # datasets encodes lerobot's (1,)-shaped int columns through int(array([x])).
+            warnings.filterwarnings(
+                "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
+            )
             ds.save_episode()
         stats.add(s.name, s.embodiment, unified, ustate, mask)
         frames += length
