@@ -65,8 +65,9 @@ class CleaningConfig:
     # fails for a tenth of the episode leaves the policy blind for a whole action chunk or more.
     max_blank_fraction: float = 0.1
     # Variance of the 4-neighbour Laplacian (0-255 grey levels) below which a frame counts as
-    # motion-blurred; sharp renders and photos are in the hundreds, a 7x7 box blur of a
-    # textured image falls below 10.
+    # motion-blurred. Measured on the fixtures' 64x64 block textures: ~6,600 sharp, ~50 after a
+    # 7x7 box blur, ~5 after 15x15. 10 catches only heavy blur, so that smoothly shaded
+    # simulator renders are not dropped; raise it for real camera images.
     min_sharpness: float = 10.0
     # Episodes with more than this share of blurred sampled frames are dropped.
     max_blur_fraction: float = 0.5
