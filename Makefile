@@ -10,6 +10,8 @@ RUST_SRC := $(shell find crates -path '*/fuzz' -prune -o \( -name '*.rs' -o -nam
 export VIRTUAL_ENV := $(abspath $(VENV))
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 export PYO3_PYTHON := $(abspath $(PY))
+# lerobot and huggingface_hub must never go online (nothing here can be downloaded).
+export HF_HUB_OFFLINE := 1
 
 .PHONY: help demo test test-rust test-python bench lint fuzz clean
 

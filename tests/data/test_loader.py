@@ -40,9 +40,9 @@ def test_raw_mode_equals_lerobot_with_delta_timestamps(libero_root, horizon):
         ends += bool(b["action_is_pad"].any())
     # Each episode's last horizon-1 frames have chunks that cross its end.
     assert ends == sum(min(24 + 3 * e, horizon - 1) for e in range(6))
-    batch = raw.__getitems__([0, 5, len(raw) - 1])
+    batch = raw.get_batch([0, 5, len(raw) - 1])
     assert batch["action"].shape == (3, horizon, 7)
-    assert torch.equal(batch["action"][2], raw[len(raw) - 1]["action"])
+    assert torch.equal(torch.from_numpy(batch["action"][2]), raw[len(raw) - 1]["action"])
 
 
 def expected_items(root, horizon, level="dataset"):
@@ -109,12 +109,12 @@ def test_batches_equal_items_and_workers_equal_the_main_process(mix):
     out, _ = mix
     ds = UniActDataset(out, horizon=H)
     idx = [3, 0, 150, len(ds) - 1, 3]
-    batch = ds.__getitems__(idx)
+    batch = ds.get_batch(idx)
     for k, i in enumerate(idx):
         item = ds[i]
         for key, v in item.items():
             if isinstance(v, torch.Tensor):
-                assert torch.equal(batch[key][k], v), key
+                assert torch.equal(torch.as_tensor(batch[key][k]), v), key
             else:
                 assert batch[key][k] == v
     p = frame_probabilities(FrameIndex.from_dataset(ds), "task")
@@ -131,6 +131,8 @@ def test_batches_equal_items_and_workers_equal_the_main_process(mix):
         return got
 
     a, b = epochs(0), epochs(2)
+    plain = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))  # item path, default collate
+    assert torch.equal(plain["action"], torch.from_numpy(ds.get_batch([0, 1, 2, 3])["action"]))
     assert len(a) == len(b) == 6 and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     assert not torch.equal(a[0], a[3])  # epochs differ
 
@@ -140,7 +142,7 @@ def test_numbers_only_and_bad_arguments(mix):
     ds = UniActDataset(out, cameras=())
     assert not any(k.startswith("observation.images.") for k in ds[0])
     with pytest.raises(IndexError, match=f"index {len(ds)} out of range"):
-        ds.__getitems__([0, len(ds)])
+        ds.get_batch([0, len(ds)])
     with pytest.raises(ValueError, match=r"cameras \['side'\] not in the dataset"):
         UniActDataset(out, cameras=["side"])
     with pytest.raises(ValueError, match="horizon must be >= 1"):

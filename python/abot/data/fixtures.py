@@ -50,14 +50,15 @@ def write_libero(
     tasks: tuple[str, ...] = ("put the bowl on the plate", "open the top drawer"),
     videos: bool = False,
     edit: Edit | None = None,
+    cameras: tuple[str, ...] = ("image", "wrist_image"),
 ) -> Path:
-    """A LIBERO-as-converted dataset (preset ``libero``) at ``root``; returns ``root``."""
+    """A LIBERO-as-converted dataset (preset ``libero``) at ``root``; returns ``root``.
+    ``cameras`` selects which of its two views are written (``()`` for numbers only)."""
     rng = np.random.default_rng(seed)
     feats = {
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
-        "observation.images.image": _image_feature(size, videos),
-        "observation.images.wrist_image": _image_feature(size, videos),
+        **{f"observation.images.{c}": _image_feature(size, videos) for c in cameras},
     }
     ds = _create(root, 20, feats, videos)
     scene = texture(rng, size)
@@ -74,10 +75,10 @@ def write_libero(
             frame = {
                 "observation.state": state.astype(np.float32),
                 "action": a.astype(np.float32),
-                "observation.images.image": np.roll(scene, t, axis=1),
-                "observation.images.wrist_image": np.roll(scene, -t, axis=0),
                 "task": tasks[ep % len(tasks)],
             }
+            views = {"image": np.roll(scene, t, axis=1), "wrist_image": np.roll(scene, -t, axis=0)}
+            frame |= {f"observation.images.{c}": views[c] for c in cameras}
             ds.add_frame(edit(ep, t, frame) if edit else frame)
             p = p + 0.05 * a[:3]
             r = Rotation.from_rotvec(0.5 * a[3:6]) * r

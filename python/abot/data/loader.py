@@ -1,8 +1,10 @@
 """Chunked loading of UniACT datasets (and of raw LeRobot sources, for checking).
 
 Every column is read once with pyarrow into memory; an item is then a few array gathers, and a
-batch (``__getitems__``, which torch's DataLoader calls with a whole batch of indices) is the
-same gathers vectorised. Images stay PNG bytes until an item asks for them.
+batch (:meth:`UniActDataset.get_batch`) is the same gathers vectorised. Images stay PNG bytes
+until an item asks for them. :func:`make_loader` hands whole batches of indices to the workers
+and sends numpy arrays back (pickled by value: ten times cheaper than torch's shared-memory
+tensors for batches this small), turning them into tensors in the main process.
 
 Items of :class:`UniActDataset` (batches add a leading B):
 
@@ -19,14 +21,14 @@ Steps past an episode's end are zero-motion deltas with the gripper held at its 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
 import torch
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, SequentialSampler
 
 from abot.data import convert as names
 from abot.data.lerobot_io import decode_png, fixed_list, read_columns, read_info, read_tasks
@@ -62,8 +64,8 @@ class _Images:
     def get(self, i: int) -> np.ndarray:
         return decode_png(self.data[i].as_py())
 
-    def batch(self, idx: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(np.stack([self.get(int(i)) for i in idx])).permute(0, 3, 1, 2)
+    def batch(self, idx: np.ndarray) -> np.ndarray:
+        return np.stack([self.get(int(i)) for i in idx]).transpose(0, 3, 1, 2)  # (B, 3, H, W)
 
 
 class UniActDataset(Dataset):
@@ -179,20 +181,17 @@ class UniActDataset(Dataset):
         mask = valid[..., None] & self.mask[idx, None]
         return actions, mask  # (B, H, 14), (B, H, 14)
 
-    def __getitems__(self, indices: Sequence[int]) -> dict[str, Any]:
-        """A collated batch (what DataLoader asks for when a batch sampler is used)."""
-        idx = np.asarray(indices, dtype=np.int64)
-        if len(idx) and (idx.min() < 0 or idx.max() >= len(self)):
-            bad = int(idx[(idx < 0) | (idx >= len(self))][0])
-            raise IndexError(f"index {bad} out of range for {len(self)} frames")
+    def get_batch(self, indices: Sequence[int]) -> dict[str, Any]:
+        """The items at ``indices`` collated (leading dim B), as numpy arrays and lists."""
+        idx = _check_indices(indices, len(self))
         actions, mask = self._chunks(idx)
         batch: dict[str, Any] = {
-            names.STATE: torch.from_numpy(self.state[idx]),
-            names.ACTION: torch.from_numpy(actions),
-            names.ACTION_MASK: torch.from_numpy(mask),
-            names.CAMERA_MASK: torch.from_numpy(self.camera_mask[idx]),
-            EMBODIMENT_ID: torch.from_numpy(self.embodiment[idx]),
-            DATASET_ID: torch.from_numpy(self.dataset[idx]),
+            names.STATE: self.state[idx],
+            names.ACTION: actions,
+            names.ACTION_MASK: mask,
+            names.CAMERA_MASK: self.camera_mask[idx],
+            EMBODIMENT_ID: self.embodiment[idx],
+            DATASET_ID: self.dataset[idx],
             INSTRUCTION: [self.tasks[int(t)] for t in self.task[idx]],
             SUBTASK: [self.subtasks[int(s)] if s >= 0 else "" for s in self.subtask[idx]],
         }
@@ -201,8 +200,23 @@ class UniActDataset(Dataset):
         return batch
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        b = self.__getitems__([int(i)])
-        return {k: v[0] for k, v in b.items()}
+        return _item(self.get_batch([i]))
+
+
+def _check_indices(indices: Sequence[int], n: int) -> np.ndarray:
+    idx = np.asarray(indices, dtype=np.int64)
+    if len(idx) and (idx.min() < 0 or idx.max() >= n):
+        bad = int(idx[(idx < 0) | (idx >= n)][0])
+        raise IndexError(f"index {bad} out of range for {n} frames")
+    return idx
+
+
+def _to_torch(batch: dict[str, Any]) -> dict[str, Any]:
+    return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+
+
+def _item(batch: dict[str, Any]) -> dict[str, Any]:
+    return {k: v[0] for k, v in _to_torch(batch).items()}
 
 
 class RawDataset(Dataset):
@@ -239,27 +253,72 @@ class RawDataset(Dataset):
     def __len__(self) -> int:
         return len(self.start)
 
-    def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
-        idx = np.asarray(indices, dtype=np.int64)
+    def get_batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
+        """The items at ``indices`` collated (leading dim B), as numpy arrays."""
+        idx = _check_indices(indices, len(self))
         steps = idx[:, None] + self._offsets
         pad = steps >= self.stop[idx, None]
         steps = np.minimum(steps, self.stop[idx, None] - 1)
-        out = {k: torch.from_numpy(v[idx]) for k, v in self.keys.items()}
+        out = {k: v[idx] for k, v in self.keys.items()}
         for k, v in self.chunked.items():
-            out[k] = torch.from_numpy(v[steps])
-            out[f"{k}_is_pad"] = torch.from_numpy(pad)
+            out[k] = v[steps]
+            out[f"{k}_is_pad"] = pad
         for k, images in self.images.items():
             out[k] = images.batch(idx)
         return out
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        b = self.__getitems__([int(i)])
-        return {k: v[0] for k, v in b.items()}
+        return _item(self.get_batch([i]))
 
 
-def _as_batch(batch: Any) -> Any:
-    """DataLoader collate function: ``__getitems__`` already returns a collated batch."""
+class _Batches(Dataset):
+    """Index = a list of frame indices; item = that batch (numpy), for the workers."""
+
+    def __init__(self, dataset: UniActDataset | RawDataset) -> None:
+        self.dataset = dataset
+
+    def __getitem__(self, indices: list[int]) -> dict[str, Any]:
+        return self.dataset.get_batch(indices)
+
+
+def _keep(batch: Any) -> Any:
     return batch
+
+
+class Loader:
+    """Batches of a dataset as tensors, drawn by a sampler, optionally from worker processes.
+
+    Build it with :func:`make_loader`. The sampler runs in this process, so ``set_epoch`` on it
+    takes effect at the next ``iter`` even with persistent workers.
+    """
+
+    def __init__(
+        self,
+        dataset: UniActDataset | RawDataset,
+        batch_size: int,
+        sampler: Sampler[int],
+        num_workers: int,
+        persistent_workers: bool,
+        drop_last: bool,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.sampler = sampler
+        self._loader = DataLoader(
+            _Batches(dataset),
+            batch_size=None,
+            sampler=BatchSampler(sampler, batch_size, drop_last),
+            num_workers=num_workers,
+            persistent_workers=persistent_workers and num_workers > 0,
+            collate_fn=_keep,
+        )
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        for batch in self._loader:
+            yield _to_torch(batch)
+
+    def __len__(self) -> int:
+        return len(self._loader)
 
 
 def make_loader(
@@ -269,19 +328,18 @@ def make_loader(
     num_workers: int = 0,
     persistent_workers: bool = False,
     drop_last: bool = False,
-) -> DataLoader:
-    """A DataLoader whose batches come from ``dataset.__getitems__`` in one vectorised call.
+) -> Loader:
+    """Batches of ``dataset`` (tensors), each gathered in one vectorised call.
 
     ``sampler`` decides which frames are drawn (see :mod:`abot.data.sampling`; default: each
     frame once, in order). Forked workers are safe: abot_core switches its thread pool off in
     them.
     """
-    return DataLoader(
+    return Loader(
         dataset,
-        batch_size=batch_size,
-        sampler=sampler,
-        num_workers=num_workers,
-        persistent_workers=persistent_workers and num_workers > 0,
-        collate_fn=_as_batch,
-        drop_last=drop_last,
+        batch_size,
+        sampler if sampler is not None else SequentialSampler(range(len(dataset))),
+        num_workers,
+        persistent_workers,
+        drop_last,
     )
