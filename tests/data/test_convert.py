@@ -311,3 +311,26 @@ def test_video_sources_convert_frame_exactly_to_their_decoded_frames(tmp_path):
 
     stored = UniActDataset(tmp_path / "out")[12]["observation.images.main"].numpy()
     assert np.array_equal(stored.transpose(1, 2, 0), frames[0])  # PNG: lossless
+
+
+def test_sharded_writing_equals_one_writer(tmp_path, mix, libero_root, aloha_root):
+    out, _ = mix
+    libero = Source.from_preset("libero", libero_root)
+    libero = Source(**{**libero.__dict__, "subtasks": "meta/subtasks.jsonl"})
+    sharded = tmp_path / "sharded"
+    convert(
+        [libero, Source.from_preset("aloha", aloha_root)],
+        sharded,
+        workers=2,
+        writers=3,
+        progress=False,
+    )
+    a, b = uniact_rows(sharded), uniact_rows(out)
+    assert a.equals(b)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    x, y = LeRobotDataset("a/s", root=sharded), LeRobotDataset("a/o", root=out)
+    assert x.num_episodes == y.num_episodes == 9
+    for i in (0, 100, len(x) - 1):
+        assert x[i]["task"] == y[i]["task"]
+        assert (x[i]["observation.images.main"] == y[i]["observation.images.main"]).all()

@@ -149,3 +149,17 @@ def test_numbers_only_and_bad_arguments(mix):
         UniActDataset(out, horizon=0)
     with pytest.raises(ValueError, match="level must be dataset, embodiment or overall"):
         UniActDataset(out, level="robot")
+
+
+def test_grouped_worker_batches_split_back_exactly(mix):
+    out, _ = mix
+    ds = UniActDataset(out, horizon=4, cameras=())
+    sampler = FrameSampler(np.ones(len(ds)), num_samples=100, seed=2)
+    for drop_last in (False, True):
+        main = make_loader(ds, batch_size=32, sampler=sampler, drop_last=drop_last)
+        work = make_loader(ds, batch_size=32, sampler=sampler, num_workers=2, drop_last=drop_last)
+        a, b = list(main), list(work)
+        assert len(a) == len(b) == len(main) == (3 if drop_last else 4)
+        assert [len(x["action"]) for x in b] == ([32] * 3 if drop_last else [32, 32, 32, 4])
+        assert all(torch.equal(x["action"], y["action"]) for x, y in zip(a, b, strict=True))
+        assert all(x["instruction"] == y["instruction"] for x, y in zip(a, b, strict=True))

@@ -60,6 +60,8 @@ META_SOURCES = "meta/abot_sources.json"
 META_STATS = "meta/abot_stats.json"
 META_REPORT = "meta/abot_cleaning_report.json"
 INVALID_VALUES = "invalid_values"
+# Frames per parallel writer process, at least (each pays a torch import of a few seconds).
+FRAMES_PER_WRITER = 2000
 
 
 class ConversionError(ValueError):
@@ -85,6 +87,7 @@ def convert(
     cleaning: CleaningConfig | None = None,
     translate: Translate | None = None,
     workers: int | None = None,
+    writers: int | None = None,
     progress: bool = True,
 ) -> Report:
     """Converts ``sources`` into one UniACT dataset at ``out``.
@@ -96,6 +99,8 @@ def convert(
         cleaning: thresholds of the cleaning rules.
         translate: hook for non-English instructions (default: drop and report).
         workers: staging processes (default: CPU count; 1 stages in this process).
+        writers: lerobot writer processes, each writing a shard that lerobot's aggregation
+            then joins (default: up to ``workers``, one per 2,000 frames).
         progress: print a progress bar and the summary table.
 
     Returns:
@@ -144,7 +149,20 @@ def convert(
     staged = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    frames = _write(partial, plans, jobs, verdicts, cameras, fps, cfg, report, progress)
+    workers = workers or os.cpu_count() or 1
+    frames = _write(
+        partial,
+        plans,
+        jobs,
+        verdicts,
+        cameras,
+        fps,
+        cfg,
+        report,
+        writers or workers,
+        writers is None,
+        progress,
+    )
     written = time.perf_counter() - t0
     if frames == 0:
         raise ConversionError(
@@ -391,38 +409,31 @@ def _features(cameras: dict[str, list[int]]) -> dict[str, dict[str, Any]]:
     return feats
 
 
-def _write(
-    partial: Path,
+@dataclass(frozen=True)
+class _Episode:
+    """One kept episode, ready for the writer (picklable)."""
+
+    plan: _Plan
+    pos: int
+    staged: Path
+    instruction: dict[int, str]  # source task_index -> cleaned instruction
+    subtask: np.ndarray  # (T,) int64, -1 where none
+    embodiment: int
+
+
+def _decide(
     plans: list[_Plan],
     jobs: list[tuple[_Plan, int, Path]],
     verdicts: dict[tuple[int, str], cl.InstructionVerdict],
-    cameras: dict[str, list[int]],
-    fps: float,
-    cfg: CleaningConfig,
     report: Report,
-    progress: bool,
-) -> int:
-    import datasets
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    datasets.disable_progress_bars()
-    root = partial / "dataset"
-    if root.exists():
-        shutil.rmtree(root)
-    ds = LeRobotDataset.create(
-        repo_id=f"abot/{partial.name.removesuffix('.partial')}",
-        fps=int(round(fps)),
-        features=_features(cameras),
-        root=root,
-        use_videos=False,
-        image_writer_threads=4 if cameras else 0,
-    )
+    stats: GroupStats,
+) -> tuple[list[_Episode], list[str]]:
+    """Merges staging and instruction verdicts into the report; returns the kept episodes in
+    order and the subtask instruction table."""
     embodiments = sorted({p.source.embodiment for p in plans})
-    stats = GroupStats()
     subtask_table: dict[str, int] = {}
-    frames = 0
-    blank = {cam: np.zeros(shape, dtype=np.uint8) for cam, shape in cameras.items()}
-    for plan, pos, path in _progress(iter(jobs), len(jobs), "writing", progress):
+    kept = []
+    for plan, pos, path in jobs:
         s = plan.source
         ep = int(plan.episodes.index[pos])
         with np.load(path) as z:
@@ -438,8 +449,7 @@ def _write(
             refined += v.refined
             if v.dropped:
                 details.append(f"{v.dropped[0]}: {v.detail}")
-        length = len(unified)
-        sub = np.full(length, -1, dtype=np.int64)
+        sub = np.full(len(unified), -1, dtype=np.int64)
         for a, b, text in plan.subtasks.get(ep, []):
             v = verdicts[plan.index, text]
             if v.text is None:
@@ -448,26 +458,63 @@ def _write(
                     f"{cl.SUBTASK_DROPPED}: frames [{a}, {b}): {v.dropped[0]} {v.detail}"
                 )
                 continue
-            sub[a:b] = subtask_table.setdefault(v.text, len(subtask_table))
-        report.add(s.name, ep, length, dropped, refined, details)
+            if not dropped:
+                sub[a:b] = subtask_table.setdefault(v.text, len(subtask_table))
+        report.add(s.name, ep, len(unified), dropped, refined, details)
         if dropped:
             continue
-        instruction = {ti: verdicts[plan.index, tasks[ti]].text for ti in set(task_index.tolist())}
-        reader = _reader(plan)
-        images = {cam: reader.images(pos, key, np.arange(length)) for key, cam in s.cameras.items()}
+        stats.add(s.name, s.embodiment, unified, ustate, mask)
+        instruction = {
+            int(ti): str(verdicts[plan.index, tasks[int(ti)]].text)
+            for ti in set(task_index.tolist())
+        }
+        kept.append(_Episode(plan, pos, path, instruction, sub, embodiments.index(s.embodiment)))
+    return kept, list(subtask_table)
+
+
+def _write_episodes(
+    root: Path, repo_id: str, episodes: list[_Episode], cameras: dict[str, list[int]], fps: float
+) -> int:
+    """Writes ``episodes`` with lerobot's writer into a new dataset at ``root``; returns the
+    number of frames."""
+    import datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    datasets.disable_progress_bars()
+    if root.exists():
+        shutil.rmtree(root)
+    ds = LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=int(round(fps)),
+        features=_features(cameras),
+        root=root,
+        use_videos=False,
+        image_writer_threads=4 if cameras else 0,
+    )
+    blank = {cam: np.zeros(shape, dtype=np.uint8) for cam, shape in cameras.items()}
+    frames = 0
+    for e in episodes:
+        with np.load(e.staged) as z:
+            unified, ustate, mask, task_index = z["unified"], z["state"], z["mask"], z["task_index"]
+        length = len(unified)
+        reader = _reader(e.plan)
+        images = {
+            cam: reader.images(e.pos, key, np.arange(length))
+            for key, cam in e.plan.source.cameras.items()
+        }
         cam_mask = np.array([cam in images for cam in cameras] or [False])
-        emb = embodiments.index(s.embodiment)
+        ep = int(e.plan.episodes.index[e.pos])
         for t in range(length):
             frame: dict[str, Any] = {
                 ACTION: unified[t],
                 STATE: ustate[t],
                 ACTION_MASK: mask,
                 CAMERA_MASK: cam_mask,
-                DATASET_INDEX: np.array([plan.index]),
-                EMBODIMENT_INDEX: np.array([emb]),
+                DATASET_INDEX: np.array([e.plan.index]),
+                EMBODIMENT_INDEX: np.array([e.embodiment]),
                 SOURCE_EPISODE: np.array([ep]),
-                SUBTASK_INDEX: sub[t : t + 1],
-                "task": instruction[int(task_index[t])],
+                SUBTASK_INDEX: e.subtask[t : t + 1],
+                "task": e.instruction[int(task_index[t])],
             }
             for cam in cameras:
                 frame[IMAGE_PREFIX + cam] = images[cam][t] if cam in images else blank[cam]
@@ -480,10 +527,54 @@ def _write(
                 "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
             )
             ds.save_episode()
-        stats.add(s.name, s.embodiment, unified, ustate, mask)
         frames += length
     ds.finalize()
-    if frames:
+    return frames
+
+
+def _write_shard(args: tuple[Path, str, list[_Episode], dict[str, list[int]], float]) -> int:
+    """A shard writer process: writes its episodes, then marks the shard complete."""
+    root = args[0]
+    frames = _write_episodes(*args)
+    (root.parent / f"{root.name}.done").write_text(str(frames))
+    return frames
+
+
+def _shard_ranges(episodes: list[_Episode], shards: int) -> list[tuple[int, int]]:
+    """Contiguous [start, stop) ranges of the episode list with about equal frame counts."""
+    sizes = np.array([len(e.subtask) for e in episodes])
+    cut = np.searchsorted(np.cumsum(sizes), np.arange(1, shards) * sizes.sum() / shards)
+    bounds = np.unique(np.concatenate([[0], cut, [len(episodes)]]))
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def _write(
+    partial: Path,
+    plans: list[_Plan],
+    jobs: list[tuple[_Plan, int, Path]],
+    verdicts: dict[tuple[int, str], cl.InstructionVerdict],
+    cameras: dict[str, list[int]],
+    fps: float,
+    cfg: CleaningConfig,
+    report: Report,
+    writers: int,
+    heuristic: bool,
+    progress: bool,
+) -> int:
+    stats = GroupStats()
+    kept, subtasks = _decide(plans, jobs, verdicts, report, stats)
+    root = partial / "dataset"
+    repo_id = f"abot/{partial.name.removesuffix('.partial')}"
+    frames = sum(len(e.subtask) for e in kept)
+    # Parallel writers pay a torch import each; they are worth it from a few thousand frames.
+    shards = min(writers, max(1, frames // FRAMES_PER_WRITER)) if heuristic else writers
+    shards = max(1, min(shards, len(kept)))
+    if kept and shards == 1:
+        _write_episodes(root, repo_id, kept, cameras, fps)
+    elif kept:
+        _write_sharded(partial, root, repo_id, kept, cameras, fps, shards, progress)
+    if kept:
+        embodiments = sorted({p.source.embodiment for p in plans})
         meta = {
             "format": "uniact-1",
             "fps": fps,
@@ -502,13 +593,57 @@ def _write(
             ],
             "embodiments": embodiments,
             "cameras": list(cameras),
-            "subtasks": list(subtask_table),
+            "subtasks": subtasks,
             "cleaning": asdict(cfg),
         }
         (root / META_SOURCES).write_text(json.dumps(meta, indent=1))
         stats.save(root / META_STATS)
+    else:
+        root.mkdir(parents=True, exist_ok=True)
+        (root / "meta").mkdir(exist_ok=True)
     report.save(root / META_REPORT)
     return frames
+
+
+def _write_sharded(
+    partial: Path,
+    root: Path,
+    repo_id: str,
+    kept: list[_Episode],
+    cameras: dict[str, list[int]],
+    fps: float,
+    shards: int,
+    progress: bool,
+) -> None:
+    """Writes contiguous shards in parallel processes, then joins them with lerobot's own
+    aggregation. Finished shards survive a kill; the shard layout is fixed at the first try."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    layout_file = partial / "shards.json"
+    if layout_file.is_file():
+        ranges = [tuple(r) for r in json.loads(layout_file.read_text())]
+    else:
+        ranges = _shard_ranges(kept, shards)
+        layout_file.write_text(json.dumps(ranges))
+    dirs = [partial / "shards" / f"{k:03d}" for k in range(len(ranges))]
+    todo = [
+        (d, f"{repo_id}-shard{k}", kept[a:b], cameras, fps)
+        for k, (d, (a, b)) in enumerate(zip(dirs, ranges, strict=True))
+        if not (d.parent / f"{d.name}.done").is_file()
+    ]
+    if todo:
+        with ProcessPoolExecutor(len(todo), mp_context=get_context("spawn")) as pool:
+            for _ in _progress(pool.map(_write_shard, todo), len(todo), "writing shards", progress):
+                pass
+    if root.exists():
+        shutil.rmtree(root)
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
+        )
+        aggregate_datasets(
+            [f"{repo_id}-shard{k}" for k in range(len(dirs))], repo_id, roots=dirs, aggr_root=root
+        )
 
 
 _task_cache: dict[Path, dict[int, str]] = {}

@@ -80,13 +80,25 @@ def read_columns(root: Path, columns: list[str]) -> pa.Table:
 
 
 def fixed_list(table: pa.Table, column: str, dtype: type = np.float64) -> np.ndarray:
-    """A fixed-size-list column as an (N, width) array (scalars as (N, 1))."""
+    """A list column of equal-length rows as an (N, width) array (scalars as (N, 1)).
+
+    lerobot writes fixed-size lists; its aggregation rewrites them as plain lists.
+    """
     col = table[column].combine_chunks()
+    n = len(col)
     if pa.types.is_fixed_size_list(col.type):
-        width = col.type.list_size
         values = col.flatten().to_numpy(zero_copy_only=False)
-        return np.asarray(values, dtype=dtype).reshape(len(col), width)
-    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=dtype).reshape(len(col), 1)
+        return np.asarray(values, dtype=dtype).reshape(n, col.type.list_size)
+    if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+        lengths = pc.list_value_length(col).to_numpy(zero_copy_only=False)
+        if n and (lengths != lengths[0]).any():
+            i = int(np.flatnonzero(lengths != lengths[0])[0])
+            raise DatasetFormatError(
+                f"column {column!r}: row {i} has {lengths[i]} values, row 0 has {lengths[0]}"
+            )
+        values = col.flatten().to_numpy(zero_copy_only=False)
+        return np.asarray(values, dtype=dtype).reshape(n, int(lengths[0]) if n else 0)
+    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=dtype).reshape(n, 1)
 
 
 @dataclass(frozen=True)

@@ -289,7 +289,9 @@ class Loader:
     """Batches of a dataset as tensors, drawn by a sampler, optionally from worker processes.
 
     Build it with :func:`make_loader`. The sampler runs in this process, so ``set_epoch`` on it
-    takes effect at the next ``iter`` even with persistent workers.
+    takes effect at the next ``iter`` even with persistent workers. With workers, each worker
+    task is ``group`` consecutive batches, split again here: torch's per-message cost (about
+    0.4 ms here) is paid once per group.
     """
 
     def __init__(
@@ -300,25 +302,33 @@ class Loader:
         num_workers: int,
         persistent_workers: bool,
         drop_last: bool,
+        group: int = 8,
     ) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        self.sampler = sampler
+        self.sampler, self.batch_size, self.drop_last = sampler, batch_size, drop_last
+        self.group = group if num_workers > 0 else 1
         self._loader = DataLoader(
             _Batches(dataset),
             batch_size=None,
-            sampler=BatchSampler(sampler, batch_size, drop_last),
+            sampler=BatchSampler(sampler, batch_size * self.group, False),
             num_workers=num_workers,
             persistent_workers=persistent_workers and num_workers > 0,
             collate_fn=_keep,
         )
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        for batch in self._loader:
-            yield _to_torch(batch)
+        b = self.batch_size
+        for big in self._loader:
+            n = len(big[names.ACTION])
+            for i in range(0, n, b):
+                if self.drop_last and i + b > n:
+                    return
+                yield _to_torch({k: v[i : i + b] for k, v in big.items()})
 
     def __len__(self) -> int:
-        return len(self._loader)
+        n = len(self.sampler)  # type: ignore[arg-type]
+        return n // self.batch_size if self.drop_last else -(-n // self.batch_size)
 
 
 def make_loader(
