@@ -87,14 +87,16 @@ def main() -> None:
             rows.append((label, "convert", conv, 0, 0))
             print(f"{label:16} convert: {conv:.0f} frames/s", file=sys.stderr)
         print(
-            "\n| fixture | workers | LeRobotDataset | ours, raw mode | ours, UniACT | raw / lerobot | UniACT / lerobot |"
+            "\n| fixture | workers | LeRobotDataset | ours, raw mode | ours, UniACT "
+            "| raw / lerobot | UniACT / lerobot |"
         )
         print("|---|---|---|---|---|---|---|")
         for label, w, p, r, u in rows:
             if w == "convert":
                 continue
             print(
-                f"| {label} | {w} | {p:,.0f} | {r:,.0f} | {u:,.0f} | {r / p:,.0f}x | {u / p:,.0f}x |"
+                f"| {label} | {w} | {p:,.0f} | {r:,.0f} | {u:,.0f} "
+                f"| {r / p:,.0f}x | {u / p:,.0f}x |"
             )
         print("\n| fixture | conversion (frames/s, 2 processes) |\n|---|---|")
         for label, w, p, _, _ in rows:

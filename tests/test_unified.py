@@ -57,8 +57,11 @@ def test_base_frame_deltas_become_ee_deltas_and_back():
     assert np.abs(st[:, 13] - (states[:, 6] + 1) / 2).max() <= 1e-15
 
 
-OSC = LIBERO.replace('repr = "rotvec" }', 'repr = "rotvec", position_scale = 0.05, rotation_scale = 0.5 }', 1).replace(
-    "open = -1.0, closed = 1.0 }", "open = -1.0, closed = 1.0, state_open = 0.04, state_closed = 0.0 }"
+OSC = LIBERO.replace(
+    'repr = "rotvec" }', 'repr = "rotvec", position_scale = 0.05, rotation_scale = 0.5 }', 1
+).replace(
+    "open = -1.0, closed = 1.0 }",
+    "open = -1.0, closed = 1.0, state_open = 0.04, state_closed = 0.0 }",
 )
 
 
@@ -84,7 +87,8 @@ def test_rotation_scale_needs_rotation_vectors():
     bad = OSC.replace('repr = "rotvec", position', 'repr = "euler_xyz", position')
     with pytest.raises(abot_core.AbotError, match=r"arms\[0\]\.action\.rotation_scale needs"):
         ActionSpec.from_toml(bad)
-    with pytest.raises(abot_core.AbotError, match=r"state_open \(0\) and state_closed \(0\) must be finite and differ"):
+    msg = r"state_open \(0\) and state_closed \(0\) must be finite and differ"
+    with pytest.raises(abot_core.AbotError, match=msg):
         ActionSpec.from_toml(OSC.replace("state_open = 0.04", "state_open = 0.0"))
 
 

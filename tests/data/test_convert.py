@@ -334,3 +334,23 @@ def test_sharded_writing_equals_one_writer(tmp_path, mix, libero_root, aloha_roo
     for i in (0, 100, len(x) - 1):
         assert x[i]["task"] == y[i]["task"]
         assert (x[i]["observation.images.main"] == y[i]["observation.images.main"]).all()
+
+
+def test_the_template_preset_converts_its_schema(tmp_path):
+    from abot.data.fixtures import write_template
+
+    root = write_template(tmp_path / "mine")
+    out = tmp_path / "out"
+    convert([Source.from_preset("template", root)], out, workers=1, progress=False)
+    src = read_columns(root, ["action", "observation.state"])
+    a = fixed_list(src, "action")
+    s = fixed_list(src, "observation.state")
+    u = fixed_list(read_columns(out, ["action"]), "action")
+    r = Rotation.from_quat(s[:, 3:7])
+    # scipy: the step from the state's pose to the commanded one, in the end-effector frame.
+    assert np.abs(u[:, 7:10] - r.inv().apply(a[:, :3] - s[:, :3])).max() <= 1e-12
+    assert (
+        np.abs(u[:, 10:13] - (r.inv() * Rotation.from_quat(a[:, 3:7])).as_rotvec()).max() <= 1e-12
+    )
+    assert np.abs(u[:, 13] - a[:, 7] / 0.08).max() <= 1e-6
+    assert (u[:, :7] == 0).all()

@@ -609,7 +609,10 @@ impl NormStats {
             .map(|j| *count.get(j).or(count.first()).unwrap_or(&0.0) as u64)
             .collect();
         let lists = [("mean", &mean), ("std", &std), ("min", &min), ("max", &max)];
-        let named = quantiles.iter().map(|&l| quantile_key(l)).collect::<Vec<_>>();
+        let named = quantiles
+            .iter()
+            .map(|&l| quantile_key(l))
+            .collect::<Vec<_>>();
         let all = lists
             .into_iter()
             .map(|(k, v)| (k.to_owned(), v))

@@ -131,3 +131,39 @@ def write_aloha(
         ds.save_episode()
     ds.finalize()
     return root
+
+
+def write_template(
+    root: Path, episodes: int = 3, length: int = 25, size: int = 32, seed: int = 0
+) -> Path:
+    """A dataset in the schema of the documented template (preset ``template``): absolute
+    end-effector targets as position + quaternion (x, y, z, w) + gripper opening in metres."""
+    rng = np.random.default_rng(seed)
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
+        "action": {"dtype": "float32", "shape": (8,), "names": None},
+        "observation.images.front": _image_feature(size, False),
+    }
+    ds = _create(root, 15, feats, False)
+    scene = texture(rng, size)
+    for _ in range(episodes):
+        p = rng.normal([0.4, 0.0, 0.3], 0.05)
+        r = Rotation.random(random_state=int(rng.integers(1 << 31)))
+        g = 0.0
+        for t in range(length):
+            p_next = p + rng.normal(0, 0.01, 3)
+            r_next = Rotation.from_rotvec(rng.normal(0, 0.03, 3)) * r
+            g_next = 0.08 if (t // 8) % 2 else 0.0
+            q, q_next = r.as_quat(), r_next.as_quat()
+            ds.add_frame(
+                {
+                    "observation.state": np.concatenate([p, q, [g]]).astype(np.float32),
+                    "action": np.concatenate([p_next, q_next, [g_next]]).astype(np.float32),
+                    "observation.images.front": np.roll(scene, t, axis=0),
+                    "task": "wipe the table",
+                }
+            )
+            p, r, g = p_next, r_next, g_next
+        ds.save_episode()
+    ds.finalize()
+    return root
