@@ -247,3 +247,21 @@ def test_merging_keeps_the_documented_resolution():
     d = merged.to_dict()
     for q, key in [(0.01, "q01"), (0.25, "q25"), (0.5, "q50"), (0.75, "q75"), (0.99, "q99")]:
         assert abs(d[key][0] - np.quantile(pooled, q)) <= bound
+
+
+def test_dims_never_counted_survive_saving_and_merging(tmp_path):
+    mask = np.array([True, False, True])
+    a = NormStats(3).update(rng.normal(size=(50, 3)), mask=mask)
+    d = a.to_dict(sketch=True)
+    assert d["count"] == [50, 0, 50] and d["mean"][1] is None and d["q01"][1] is None
+    back = NormStats.from_dict(d)
+    merged = back.merge(NormStats(3).update(rng.normal(size=(20, 3)), mask=mask))
+    assert merged.to_dict()["count"] == [70, 0, 70] and merged.to_dict()["max"][1] is None
+    plain = NormStats.from_dict(a.to_dict())  # without the sketch: normalises, masked dim -> 0
+    assert normalize(np.ones((2, 3)), plain)[:, 1].tolist() == [0.0, 0.0]
+    bad = a.to_dict()
+    bad["mean"][0] = None
+    with pytest.raises(
+        abot_core.AbotError, match=r"mean\[0\] is not a finite number but count\[0\] is 50"
+    ):
+        NormStats.from_dict(bad)

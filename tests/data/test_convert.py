@@ -354,3 +354,17 @@ def test_the_template_preset_converts_its_schema(tmp_path):
     )
     assert np.abs(u[:, 13] - a[:, 7] / 0.08).max() <= 1e-6
     assert (u[:, :7] == 0).all()
+
+
+def test_the_convert_command(tmp_path, libero_root, capsys):
+    from abot.cli import main
+
+    out = tmp_path / "cli"
+    args = ["convert", f"libero:{libero_root}", "--out", str(out), "--workers", "1"]
+    assert main([*args, "--clean", "max_length_z=0.5"]) == 0
+    printed = capsys.readouterr().out
+    assert "libero   dropped  abnormal_length" in printed  # the override took effect
+    assert read_info(out)["total_episodes"] < 6
+    assert main([*args, "--clean", "max_step=1"]) == 2
+    assert "--clean 'max_step=1': expected KEY=VALUE with KEY one of" in capsys.readouterr().err
+    assert main(["convert", "nope:/x", "--out", str(tmp_path / "x")]) == 2
