@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+import abot_core
 from abot_core import rotation as R
 
 TOL = 1e-12
@@ -334,3 +335,31 @@ def test_other_float_layouts_are_converted():
     assert np.abs(R.quat_to_rotvec(half) - R.quat_to_rotvec(half.astype(np.float64))).max() == 0
     view = np.broadcast_to(q[0], (1000, 4))
     assert np.array_equal(R.quat_to_rotvec(view), np.tile(expected[0], (1000, 1)))
+
+
+def test_rotvec_continuous_removes_flips_near_pi_and_keeps_the_rotations():
+    from abot_core.rotation import rotvec_continuous
+
+    rng = np.random.default_rng(21)
+    # A smooth trajectory that wanders across theta = pi about x (LIBERO's gripper-down pose).
+    t = np.linspace(0, 1, 400)
+    wobble = np.column_stack([0.2 * np.sin(9 * t), 0.15 * np.cos(7 * t), 0.1 * np.sin(5 * t)])
+    rots = Rotation.from_euler("x", np.pi) * Rotation.from_rotvec(wobble)
+    canonical = rots.as_rotvec()
+    assert np.linalg.norm(np.diff(canonical, axis=0), axis=1).max() > 5  # scipy's form flips
+    c = rotvec_continuous(canonical)
+    assert np.linalg.norm(np.diff(c, axis=0), axis=1).max() < 0.05
+    # scipy: the same rotations, to round-off.
+    assert (Rotation.from_rotvec(c) * rots.inv()).magnitude().max() <= 1e-12
+    assert np.array_equal(c[0], canonical[0])  # the first row is kept
+    far = Rotation.from_rotvec(rng.normal(0, 0.3, (50, 3))).as_rotvec()
+    assert np.array_equal(rotvec_continuous(far), far)  # nothing to do away from pi
+    batch = np.stack([canonical, canonical[::-1]])
+    assert np.array_equal(rotvec_continuous(batch)[0], c)
+    assert rotvec_continuous(canonical.astype(np.float32)).dtype == np.float32
+    bad = canonical.copy()
+    bad[7, 1] = np.nan
+    with pytest.raises(abot_core.AbotError, match=r"r\[7\]: non-finite value NaN at component 1"):
+        rotvec_continuous(bad)
+    with pytest.raises(abot_core.AbotError, match=r"expected shape \(\.\.\., T, 3\)"):
+        rotvec_continuous(np.zeros(3))

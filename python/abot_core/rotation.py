@@ -9,6 +9,7 @@ from abot_core._core.rotation import (
     rotvec_to_euler,
     rotvec_to_matrix,
     rotvec_to_quat,
+    rotvec_continuous,
     rotvec_to_rot6d,
     to_rotvec,
 )
@@ -22,6 +23,7 @@ __all__ = [
     "rotvec_to_euler",
     "rotvec_to_matrix",
     "rotvec_to_quat",
+    "rotvec_continuous",
     "rotvec_to_rot6d",
     "to_rotvec",
 ]

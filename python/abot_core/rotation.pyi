@@ -21,6 +21,7 @@ __all__ = [
     "rotvec_to_euler",
     "rotvec_to_matrix",
     "rotvec_to_quat",
+    "rotvec_continuous",
     "rotvec_to_rot6d",
     "to_rotvec",
 ]
@@ -76,6 +77,16 @@ def rot6d_to_rotvec(x: _In) -> _Array:
 
 def rotvec_to_rot6d(r: _In) -> _Array:
     """6-D rotations (..., 6) = [R[:, 0], R[:, 1]] (the first two columns of R)."""
+
+def rotvec_continuous(r: _In) -> _Array:
+    """Rotation vectors along trajectories ``r`` (..., T, 3) made continuous in time: each row
+    becomes the equivalent vector (θ + 2πn) r̂ nearest the row before it. The rotations are
+    unchanged but |r| may leave [0, π] — this removes the flips of the canonical form near
+    θ = π, where nearby rotations have opposite vectors. Copies.
+
+    Raises:
+        AbotError: a shape that is not (..., T, 3), NaN/inf (naming the first bad row).
+    """
 
 def to_rotvec(x: _In, repr: str) -> _Array:
     """Rotation vectors (..., 3) of rotations in ``repr``: 'rotvec', 'quat_xyzw', 'quat_wxyz',

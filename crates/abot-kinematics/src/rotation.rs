@@ -6,6 +6,7 @@
 
 use crate::error::{Fault, KinError, Result};
 use crate::parallel::map_items;
+use std::f64::consts::TAU;
 
 /// A quaternion `[x, y, z, w]`.
 pub type Quat = [f64; 4];
@@ -616,4 +617,44 @@ pub fn convert(arg: &'static str, x: &[f64], src: Repr, dst: Repr) -> Result<Vec
         Ok(())
     })
     .map_err(item_err(arg))
+}
+
+/// Rotation vectors along trajectories of `t` rows made continuous in time: each row becomes
+/// the equivalent vector (θ + 2πn) r̂ nearest the row before it. The rotations are unchanged;
+/// |r| may leave [0, π]. This removes the jumps of the canonical form near θ = π, where two
+/// nearby rotations have vectors pointing opposite ways.
+///
+/// Errors: a length that is not a whole number of (t, 3) trajectories, non-finite values.
+pub fn rotvec_continuous(arg: &'static str, r: &[f64], t: usize) -> Result<Vec<f64>> {
+    let n = items(arg, r, 3)?;
+    if t == 0 || !n.is_multiple_of(t) {
+        return Err(KinError::shape(
+            arg,
+            format!("{n} rotation vectors do not split into trajectories of {t}"),
+        ));
+    }
+    for i in 0..n {
+        check_finite(&r[3 * i..3 * i + 3]).map_err(|fault| KinError::Item {
+            arg,
+            index: i,
+            fault,
+        })?;
+    }
+    let mut out = r.to_vec();
+    for traj in out.chunks_exact_mut(3 * t) {
+        for k in 1..t {
+            let prev = [traj[3 * k - 3], traj[3 * k - 2], traj[3 * k - 1]];
+            let cur = [traj[3 * k], traj[3 * k + 1], traj[3 * k + 2]];
+            let theta = norm3(cur);
+            if theta == 0.0 {
+                continue;
+            }
+            let axis = scale3(cur, 1.0 / theta);
+            let turns = ((dot3(prev, axis) - theta) / TAU).round();
+            if turns != 0.0 {
+                traj[3 * k..3 * k + 3].copy_from_slice(&scale3(axis, theta + TAU * turns));
+            }
+        }
+    }
+    Ok(out)
 }

@@ -2,7 +2,8 @@
 
 use crate::array::{join, output, Input};
 use crate::error::to_py;
-use abot_kinematics::rotation::{convert, EulerSeq, Repr};
+use crate::error::AbotError;
+use abot_kinematics::rotation::{convert, rotvec_continuous as continuous, EulerSeq, Repr};
 use pyo3::prelude::*;
 
 /// Trailing dims of one rotation in `repr`.
@@ -156,7 +157,32 @@ pub fn from_rotvec<'py>(
     run(py, "r", r, Repr::Rotvec, parse_repr(repr)?)
 }
 
+/// Rotation vectors along trajectories (..., T, 3) made continuous in time (same rotations,
+/// each row the equivalent vector nearest the row before it). Copies.
+#[pyfunction]
+pub fn rotvec_continuous<'py>(
+    py: Python<'py>,
+    r: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let x = Input::extract("r", r)?;
+    let lead = x.lead(&[3], "rotation vectors")?;
+    let Some(&t) = lead.last() else {
+        return Err(AbotError::new_err(
+            "r: expected shape (..., T, 3) for trajectories of rotation vectors, got (3,)",
+        ));
+    };
+    let values = x.values()?;
+    if t == 0 {
+        return output(py, values.into_owned(), &join(&lead, &[3]), x.is_f32());
+    }
+    let out = py
+        .detach(|| continuous("r", &values, t))
+        .map_err(|e| to_py(e, &[("r", &lead)]))?;
+    output(py, out, &join(&lead, &[3]), x.is_f32())
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(rotvec_continuous, m)?)?;
     m.add_function(wrap_pyfunction!(quat_to_rotvec, m)?)?;
     m.add_function(wrap_pyfunction!(rotvec_to_quat, m)?)?;
     m.add_function(wrap_pyfunction!(matrix_to_rotvec, m)?)?;
