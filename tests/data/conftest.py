@@ -12,9 +12,11 @@ from abot.data.source import Source
 
 @pytest.fixture(scope="session")
 def libero_root(tmp_path_factory):
-    return write_libero(
-        tmp_path_factory.mktemp("src") / "libero", episodes=6, length=lambda e: 24 + 3 * e
-    )
+    # Small data files: the episodes spread over several, as in real datasets.
+    root = tmp_path_factory.mktemp("src") / "libero"
+    root = write_libero(root, episodes=6, length=lambda e: 24 + 3 * e, file_mb=0.02)
+    assert len(list((root / "data").rglob("*.parquet"))) >= 3
+    return root
 
 
 @pytest.fixture(scope="session")

@@ -98,7 +98,10 @@ def test_abnormal_lengths():
     lengths = np.array([100, 104, 98, 101, 99, 103, 400, 3])
     assert cl.length_outliers(lengths, CFG).tolist() == [False] * 6 + [True, True]
     assert not cl.length_outliers(np.array([50] * 9), CFG).any()
-    assert cl.length_outliers(np.array([50] * 9 + [51]), CFG).tolist() == [False] * 9 + [True]
+    # Fixed-length data: a frame or two off is normal, a third longer is not.
+    assert not cl.length_outliers(np.array([400] * 95 + [399] * 5), CFG).any()
+    assert not cl.length_outliers(np.array([50] * 9 + [51]), CFG).any()
+    assert cl.length_outliers(np.array([50] * 9 + [70]), CFG).tolist() == [False] * 9 + [True]
     few = np.array([100, 400, 10])  # too few episodes for a robust z-score: only too-short counts
     assert cl.length_outliers(few, CFG).tolist() == [False, False, False]
 
@@ -136,7 +139,8 @@ def test_config_is_validated():
 
 def planted(ep, t, frame):
     """Episode 1: black main camera; 2: a teleport; 3: non-English; 4: a placeholder task;
-    6: a timestamp gap (frames dropped by the recorder); 7 is ~7x longer than the others."""
+    6: a timestamp gap (frames dropped by the recorder); 7 is ~7x longer than the others;
+    8: a motion-blurred wrist camera; 9: NaN in one state row."""
     if ep == 1:
         frame["observation.images.image"] = np.zeros_like(frame["observation.images.image"])
     if ep == 2 and t >= 15:
@@ -147,6 +151,12 @@ def planted(ep, t, frame):
         frame["task"] = "öffne die Schublade"
     if ep == 4:
         frame["task"] = "n/a"
+    if ep == 8:
+        frame["observation.images.wrist_image"] = box_blur(
+            frame["observation.images.wrist_image"], 15
+        )
+    if ep == 9 and t == 12:
+        frame["observation.state"] = frame["observation.state"] * np.float32(np.nan)
     return frame
 
 
@@ -167,12 +177,12 @@ def drop_frames_from_timestamps(root, episode, at, frames):
 
 def test_rules_fire_end_to_end_and_the_report_counts_them(tmp_path, capsys):
     root = write_libero(
-        tmp_path / "faulty", episodes=8, length=lambda e: 200 if e == 7 else 30, edit=planted
+        tmp_path / "faulty", episodes=10, length=lambda e: 200 if e == 7 else 30, edit=planted
     )
     drop_frames_from_timestamps(root, episode=6, at=10, frames=5)
     report = convert([Source.from_preset("libero", root)], tmp_path / "out", workers=2)
     d = report.to_dict()["datasets"]["faulty"]
-    assert d["kept"] == 2 and d["dropped"] == 6
+    assert d["kept"] == 2 and d["dropped"] == 8
     assert d["dropped_by"] == {
         cl.BLANK_FRAMES: 1,
         cl.ACTION_JUMP: 1,
@@ -180,6 +190,8 @@ def test_rules_fire_end_to_end_and_the_report_counts_them(tmp_path, capsys):
         cl.EMPTY_INSTRUCTION: 1,
         cl.TIMESTAMP_MISMATCH: 1,
         cl.ABNORMAL_LENGTH: 1,
+        cl.MOTION_BLUR: 1,
+        "invalid_values": 1,
     }
     by_ep = {e["episode_index"]: e for e in report.episodes}
     assert by_ep[1]["dropped"] == [cl.BLANK_FRAMES]
@@ -189,6 +201,8 @@ def test_rules_fire_end_to_end_and_the_report_counts_them(tmp_path, capsys):
     assert by_ep[6]["dropped"] == [cl.TIMESTAMP_MISMATCH]
     assert "step 9 lasts 0.3 s" in by_ep[6]["details"][0]
     assert by_ep[7]["dropped"] == [cl.ABNORMAL_LENGTH]
+    assert by_ep[8]["dropped"] == [cl.MOTION_BLUR] and "wrist_image" in by_ep[8]["details"][0]
+    assert by_ep[9]["dropped"] == ["invalid_values"] and "states[12, 0] is NaN" in by_ep[9]["details"][0]
     assert by_ep[0]["kept"] and by_ep[5]["kept"]
     table = capsys.readouterr().out
     assert "faulty   dropped  blank_frames" in table and "faulty   kept" in table

@@ -4,6 +4,7 @@ and Pinocchio, statistics against numpy, resumability after SIGKILL, atomicity, 
 import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -19,6 +20,7 @@ from abot.data.lerobot_io import DatasetFormatError, fixed_list, read_columns, r
 from abot.data.source import PRESETS_DIR, Source, SourceError, parse_source
 from abot.data.stats import load_stats
 from abot_core.codec import to_unified, unified_state
+from abot_core.rotation import rotvec_continuous
 
 
 def tree_digest(root):
@@ -70,6 +72,7 @@ def test_unified_columns_equal_the_codec_on_the_source(mix, libero_root, aloha_r
     rows = uniact_rows(out)
     ds = rows["dataset_index"].to_numpy()
     src_ep = rows["source_episode_index"].to_numpy()
+    canonical_flips = 0
     for d, (root, preset) in enumerate([(libero_root, "libero"), (aloha_root, "aloha")]):
         spec = Source.from_preset(preset, root).spec
         src = read_columns(root, ["action", "observation.state", "episode_index"])
@@ -80,10 +83,18 @@ def test_unified_columns_equal_the_codec_on_the_source(mix, libero_root, aloha_r
             mine = (ds == d) & (src_ep == ep)
             u, mask = to_unified(a, s, spec)
             assert np.array_equal(fixed_list(rows, "action")[mine], u)
-            assert np.array_equal(
-                fixed_list(rows, "observation.state")[mine], unified_state(s, spec)
-            )
+            want = unified_state(s, spec)
+            for o in (3, 10):  # stored continuous in time within the episode
+                want[:, o : o + 3] = rotvec_continuous(want[:, o : o + 3])
+            got = fixed_list(rows, "observation.state")[mine]
+            assert np.array_equal(got, want)
+            if d == 0:  # LIBERO's gripper points down (near pi about x): no flips
+                step = np.linalg.norm(np.diff(got[:, 10:13], axis=0), axis=1)
+                flips = np.linalg.norm(np.diff(unified_state(s, spec)[:, 10:13], axis=0), axis=1)
+                assert step.max() < 1.5  # the fixture turns at most 0.87 rad per step
+                canonical_flips += int((flips > 3).sum())
             assert (fixed_list(rows, "action_mask", bool)[mine] == mask).all()
+    assert canonical_flips > 0  # the canonical form would have flipped
 
 
 def test_aloha_states_match_pinocchio_forward_kinematics(mix, aloha_root):
@@ -177,21 +188,26 @@ def die_after(fn):
     return wrapped
 if phase == "stage":
     c._stage = die_after(c._stage)
+elif phase == "aggregate":  # every shard written, killed before lerobot's aggregation
+    import lerobot.datasets.aggregate as agg
+    agg.aggregate_datasets = die_after(agg.aggregate_datasets)
 else:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     LeRobotDataset.save_episode = die_after(LeRobotDataset.save_episode)
 if __name__ == "__main__":
-    c.convert([Source.from_preset("libero", sys.argv[3])], sys.argv[4], workers=1, progress=False)
+    writers = 3 if phase == "aggregate" else 1
+    c.convert([Source.from_preset("libero", sys.argv[3])], sys.argv[4], workers=1, writers=writers, progress=False)
 """
 
 
-@pytest.mark.parametrize("phase", ["stage", "write"])
+@pytest.mark.parametrize("phase", ["stage", "write", "aggregate"])
 def test_a_killed_conversion_resumes_without_losing_or_duplicating(tmp_path, libero_root, phase):
     script = tmp_path / "killer.py"
     script.write_text(textwrap.dedent(KILLER))
     out = tmp_path / "out"
+    after = "0" if phase == "aggregate" else "3"
     run = subprocess.run(
-        [sys.executable, str(script), phase, "3", str(libero_root), str(out)],
+        [sys.executable, str(script), phase, after, str(libero_root), str(out)],
         capture_output=True,
         env={**os.environ, "HF_HUB_OFFLINE": "1"},
         timeout=300,
@@ -202,7 +218,15 @@ def test_a_killed_conversion_resumes_without_losing_or_duplicating(tmp_path, lib
     staged = sorted(partial.glob("staging/*/*.npz"))
     assert len(staged) == (3 if phase == "stage" else 6)
     assert not list(partial.glob("staging/*/*.tmp*"))
-    convert([Source.from_preset("libero", libero_root)], out, workers=1, progress=False)
+    writers = None
+    if phase == "aggregate":
+        shards = sorted(p for p in (partial / "shards").iterdir() if p.is_dir())
+        assert len(shards) == 3 and not list((partial / "shards").glob("*.tmp"))
+        shutil.rmtree(shards[1])  # as if killed while writing it: that one is written again
+        writers = 3
+    convert(
+        [Source.from_preset("libero", libero_root)], out, workers=1, writers=writers, progress=False
+    )
     assert not partial.exists()
     ref = tmp_path / "ref"
     convert([Source.from_preset("libero", libero_root)], ref, workers=2, progress=False)
@@ -215,10 +239,30 @@ def test_a_killed_conversion_resumes_without_losing_or_duplicating(tmp_path, lib
 
 
 def test_a_different_conversion_into_the_same_partial_is_refused(tmp_path, libero_root, aloha_root):
+    import fcntl
+
     (tmp_path / "out.partial").mkdir()
     (tmp_path / "out.partial" / "plan.json").write_text("{}")
     with pytest.raises(ConversionError, match="different or unreadable conversion"):
         convert([Source.from_preset("libero", libero_root)], tmp_path / "out", progress=False)
+    # Staged with one action column, resumed with another: refused, naming what changed.
+    src = Source.from_preset("aloha", aloha_root)
+    script = tmp_path / "killer.py"
+    script.write_text(textwrap.dedent(KILLER).replace('"libero"', '"aloha"'))
+    subprocess.run(
+        [sys.executable, str(script), "stage", "1", str(aloha_root), str(tmp_path / "o2")],
+        capture_output=True,
+        env={**os.environ, "HF_HUB_OFFLINE": "1"},
+        timeout=300,
+    )
+    other = Source(**{**src.__dict__, "action_key": "observation.state"})
+    with pytest.raises(ConversionError, match=r"differs in: sources\)"):
+        convert([other], tmp_path / "o2", progress=False)
+    # A second run while the first holds the partial output is refused.
+    with open(tmp_path / "o2.partial" / "lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)
+        with pytest.raises(ConversionError, match="in use by another conversion"):
+            convert([src], tmp_path / "o2", progress=False)
 
 
 def test_ambiguous_or_mismatched_sources_are_refused_before_writing(

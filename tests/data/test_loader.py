@@ -80,7 +80,7 @@ def expected_items(root, horizon, level="dataset"):
     return out
 
 
-@pytest.mark.parametrize("level", ["dataset", "overall"])
+@pytest.mark.parametrize("level", ["dataset", "embodiment", "overall"])
 def test_uniact_items_are_normalised_unified_chunks_with_held_gripper_padding(mix, level):
     out, _ = mix
     ds = UniActDataset(out, horizon=H, level=level)
@@ -163,3 +163,29 @@ def test_grouped_worker_batches_split_back_exactly(mix):
         assert [len(x["action"]) for x in b] == ([32] * 3 if drop_last else [32, 32, 32, 4])
         assert all(torch.equal(x["action"], y["action"]) for x, y in zip(a, b, strict=True))
         assert all(x["instruction"] == y["instruction"] for x, y in zip(a, b, strict=True))
+
+
+def test_loader_state_resumes_the_same_stream_with_workers(mix):
+    out, _ = mix
+    ds = UniActDataset(out, horizon=4, cameras=())
+    p = np.ones(len(ds))
+
+    def run(workers, stop=None, state=None):
+        sampler = FrameSampler(p, num_samples=320, seed=5)
+        if state is not None:
+            sampler.load_state_dict(state)
+        sampler.set_epoch(state["epoch"] if state else 1)  # same epoch: keeps the position
+        loader = make_loader(ds, batch_size=32, sampler=sampler, num_workers=workers)
+        got = []
+        for b in loader:
+            got.append(b["action"])
+            if stop is not None and len(got) == stop:
+                return got, loader.state_dict()
+        return got, None
+
+    whole, _ = run(0)
+    head, state = run(2, stop=3)
+    assert state["position"] == 96  # what was consumed, not what the workers prefetched
+    tail, _ = run(2, state=state)
+    assert len(head) + len(tail) == len(whole) == 10
+    assert all(torch.equal(a, b) for a, b in zip(head + tail, whole, strict=True))

@@ -34,7 +34,8 @@ INSTRUCTION_NORMALISED = "instruction_normalised"
 TRANSLATED = "translated"
 EXCLUDED_CAMERA = "excluded_camera"
 SUBTASK_DROPPED = "subtask_dropped"
-# Reason code: a whole source refused.
+# A whole source is refused before anything is written (SourceError, message starting with
+# this code) when its spec or columns leave the action semantics open.
 AMBIGUOUS_SPEC = "ambiguous_spec"
 
 PLACEHOLDERS = frozenset(
@@ -79,6 +80,8 @@ class CleaningConfig:
     # episodes in the dataset, since a median of fewer says little.
     max_length_z: float = 3.5
     min_episodes_for_length: int = 5
+    # Smallest scale of that z-score, as a share of the median length (see length_outliers).
+    min_length_scale: float = 0.05
     # Episodes shorter than this are dropped whatever the others: they hold no motion to learn.
     min_length: int = 5
     # Per-step end-effector motion (unified actions and consecutive unified states) above these
@@ -260,10 +263,11 @@ def length_outliers(lengths: np.ndarray, cfg: CleaningConfig) -> np.ndarray:
         mad = np.median(np.abs(lengths - med))
         # With most lengths equal the MAD is 0; the mean absolute deviation then still
         # scales the few that differ (1.2533 makes it consistent for normal data, as 1.4826
-        # does for the MAD).
+        # does for the MAD). The floor (5 % of the median, at least one frame) keeps
+        # fixed-length datasets from dropping episodes a frame or two off.
         scale = mad / 0.6745 if mad > 0 else 1.2533 * np.mean(np.abs(lengths - med))
-        if scale > 0:
-            out |= np.abs(lengths - med) / scale > cfg.max_length_z
+        scale = max(scale, cfg.min_length_scale * med, 1.0)
+        out |= np.abs(lengths - med) / scale > cfg.max_length_z
     return out
 
 
@@ -345,7 +349,6 @@ class Report:
     def __init__(self) -> None:
         self._counts: dict[str, _Counts] = {}
         self.episodes: list[dict[str, Any]] = []
-        self.refused: dict[str, str] = {}
 
     def add(
         self,
@@ -378,10 +381,6 @@ class Report:
             }
         )
 
-    def refuse(self, dataset: str, message: str) -> None:
-        """Records a source refused as a whole (reason ``ambiguous_spec``)."""
-        self.refused[dataset] = message
-
     def to_dict(self) -> dict[str, Any]:
         """The report as JSON-ready data."""
         return {
@@ -395,9 +394,6 @@ class Report:
                     "refined_by": dict(sorted(c.refined_by.items())),
                 }
                 for name, c in self._counts.items()
-            },
-            "refused": {
-                name: {"reason": AMBIGUOUS_SPEC, "message": m} for name, m in self.refused.items()
             },
             "episodes": self.episodes,
         }
@@ -413,7 +409,6 @@ class Report:
             rows.append((name, "kept", "", str(c.kept)))
             rows += [(name, "dropped", r, str(n)) for r, n in sorted(c.dropped_by.items())]
             rows += [(name, "refined", r, str(n)) for r, n in sorted(c.refined_by.items())]
-        rows += [(name, "refused", AMBIGUOUS_SPEC, "all") for name in self.refused]
         widths = [max(len(r[i]) for r in rows) for i in range(4)]
         return "\n".join(
             "  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)).rstrip() for r in rows

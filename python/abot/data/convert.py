@@ -16,10 +16,13 @@ Sources are read with pyarrow and never written to.
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import os
 import shutil
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -44,6 +47,7 @@ from abot.data.lerobot_io import (
 from abot.data.source import Source, SourceError
 from abot.data.stats import GroupStats
 from abot_core.codec import to_unified, unified_state
+from abot_core.rotation import rotvec_continuous
 
 # Columns of a UniACT dataset.
 ACTION = "action"
@@ -128,13 +132,36 @@ def convert(
         try:
             plans.append(_plan(i, s, cfg))
         except (SourceError, DatasetFormatError) as e:
-            report.refuse(s.name, str(e))
             refused.append(f"  {s.name}: {e}")
     if refused:
-        raise SourceError("refused (nothing was written):\n" + "\n".join(refused))
+        raise SourceError(
+            f"refused ({cl.AMBIGUOUS_SPEC}; nothing was written):\n" + "\n".join(refused)
+        )
     cameras = _camera_layout(plans)
     fps = float(plans[0].info["fps"])
-    _claim(partial, plans, cfg, cameras)
+    hook = "" if translate is None else getattr(translate, "__qualname__", repr(translate))
+    lock = _claim(partial, _fingerprint(plans, cfg, cameras, hook))
+    try:
+        return _run(
+            partial, out, plans, cfg, translate, cameras, fps, workers, writers, progress, report
+        )
+    finally:
+        lock.close()
+
+
+def _run(
+    partial: Path,
+    out: Path,
+    plans: list[_Plan],
+    cfg: CleaningConfig,
+    translate: Translate | None,
+    cameras: dict[str, list[int]],
+    fps: float,
+    workers: int | None,
+    writers: int | None,
+    progress: bool,
+    report: Report,
+) -> Report:
 
     verdicts = _instruction_verdicts(plans, cfg, translate)
     jobs = [
@@ -142,9 +169,11 @@ def convert(
         for p in plans
         for pos in range(len(p.episodes.index))
     ]
-    todo = [j for j in jobs if not j[2].is_file()]
+    todo = [(p.index, pos, path) for p, pos, path in jobs if not path.is_file()]
+    _plans.clear()
+    _plans.update({p.index: p for p in plans})
     t0 = time.perf_counter()
-    for _ in _progress(_stage_all(todo, cfg, workers), len(todo), "staging", progress):
+    for _ in _progress(_stage_all(todo, cfg, workers, plans), len(todo), "staging", progress):
         pass
     staged = time.perf_counter() - t0
 
@@ -239,9 +268,14 @@ def _camera_layout(plans: list[_Plan]) -> dict[str, list[int]]:
     return {cam: shape for cam, (shape, _) in sorted(layout.items())}
 
 
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else ""
+
+
 def _fingerprint(
-    plans: list[_Plan], cfg: CleaningConfig, cameras: dict[str, list[int]]
+    plans: list[_Plan], cfg: CleaningConfig, cameras: dict[str, list[int]], translate: str
 ) -> dict[str, Any]:
+    """Everything staged and written results depend on: a resume must see the same."""
     return {
         "sources": [
             {
@@ -249,36 +283,50 @@ def _fingerprint(
                 "root": str(p.source.root),
                 "embodiment": p.source.embodiment,
                 "spec": p.source.spec.to_dict(),
-                "episodes": len(p.episodes.index),
+                "action": p.source.action_key,
+                "state": p.source.state_key,
                 "cameras": dict(p.source.cameras),
+                "exclude_cameras": list(p.source.exclude_cameras),
+                "lengths": p.episodes.length.tolist(),
+                "tasks": _digest(p.source.root / "meta" / "tasks.parquet"),
+                "subtasks": _digest(p.source.root / p.source.subtasks) if p.source.subtasks else "",
             }
             for p in plans
         ],
         "cleaning": asdict(cfg),
         "cameras": cameras,
+        "translate": translate,
     }
 
 
-def _claim(
-    partial: Path, plans: list[_Plan], cfg: CleaningConfig, cameras: dict[str, list[int]]
-) -> None:
-    """Creates ``partial`` or checks that it belongs to this same conversion."""
+def _claim(partial: Path, fingerprint: dict[str, Any]) -> Any:
+    """Creates ``partial`` or checks that it belongs to this same conversion, and locks it
+    against a second run; returns the open lock file (the lock lasts until it is closed)."""
     plan_file = partial / "plan.json"
-    fingerprint = json.loads(json.dumps(_fingerprint(plans, cfg, cameras)))
+    fingerprint = json.loads(json.dumps(fingerprint))
     if partial.exists():
         try:
             old = json.loads(plan_file.read_text())
         except (OSError, json.JSONDecodeError):
-            old = None
+            old = {}
         if old != fingerprint:
+            differ = sorted(k for k in fingerprint if old.get(k) != fingerprint[k])
             raise ConversionError(
-                f"{partial} holds a different or unreadable conversion; remove it to start over"
+                f"{partial} holds a different or unreadable conversion (differs in: "
+                f"{', '.join(differ) or 'everything'}); remove it to start over"
             )
-        return
-    (partial / "staging").mkdir(parents=True)
-    tmp = plan_file.with_suffix(".tmp")
-    tmp.write_text(json.dumps(fingerprint, indent=1))
-    os.replace(tmp, plan_file)
+    else:
+        (partial / "staging").mkdir(parents=True)
+        tmp = plan_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(fingerprint, indent=1))
+        os.replace(tmp, plan_file)
+    lock = open(partial / "lock", "w")  # noqa: SIM115 - held for the whole conversion
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.close()
+        raise ConversionError(f"{partial} is in use by another conversion") from None
+    return lock
 
 
 def _instruction_verdicts(
@@ -296,6 +344,28 @@ def _instruction_verdicts(
 # --- staging ----------------------------------------------------------------------------------
 
 _readers: dict[Path, EpisodeReader] = {}
+# The plans of the running conversion, in this process (the main one, or a worker: set once by
+# the pool initializer instead of being pickled with every job).
+_plans: dict[int, _Plan] = {}
+
+
+def _init_worker(plans: list[_Plan], parent: int) -> None:
+    _plans.clear()
+    _plans.update({p.index: p for p in plans})
+
+    def watch() -> None:
+        # A worker whose parent was killed exits instead of finishing work nobody collects.
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _pool(n: int, plans: list[_Plan]) -> ProcessPoolExecutor:
+    return ProcessPoolExecutor(
+        n, mp_context=get_context("spawn"), initializer=_init_worker, initargs=(plans, os.getpid())
+    )
 
 
 def _reader(plan: _Plan) -> EpisodeReader:
@@ -306,9 +376,9 @@ def _reader(plan: _Plan) -> EpisodeReader:
     return r
 
 
-def _stage(job: tuple[_Plan, int, Path], cfg: CleaningConfig) -> Path:
+def _stage(job: tuple[int, int, Path], cfg: CleaningConfig) -> Path:
     """Converts and checks one episode and writes its staging file (atomically)."""
-    plan, pos, path = job
+    plan, pos, path = _plans[job[0]], job[1], job[2]
     s, reader = plan.source, _reader(plan)
     rows = reader.rows(pos, [s.action_key, s.state_key, "timestamp", "task_index"])
     actions, states = fixed_list(rows, s.action_key), fixed_list(rows, s.state_key)
@@ -320,6 +390,8 @@ def _stage(job: tuple[_Plan, int, Path], cfg: CleaningConfig) -> Path:
     try:
         unified, mask = to_unified(actions, states, s.spec)
         ustate = unified_state(states, s.spec)
+        for o in (3, 10):  # no flips of the rotation vector near pi within an episode
+            ustate[:, o : o + 3] = rotvec_continuous(ustate[:, o : o + 3])
     except ValueError as e:
         dropped.append(INVALID_VALUES)
         details.append(f"{INVALID_VALUES}: {e}")
@@ -357,14 +429,14 @@ def _stage(job: tuple[_Plan, int, Path], cfg: CleaningConfig) -> Path:
     return path
 
 
-def _stage_chunk(jobs: list[tuple[_Plan, int, Path]], cfg: CleaningConfig) -> int:
+def _stage_chunk(jobs: list[tuple[int, int, Path]], cfg: CleaningConfig) -> int:
     for job in jobs:
         _stage(job, cfg)
     return len(jobs)
 
 
 def _stage_all(
-    jobs: list[tuple[_Plan, int, Path]], cfg: CleaningConfig, workers: int | None
+    jobs: list[tuple[int, int, Path]], cfg: CleaningConfig, workers: int | None, plans: list[_Plan]
 ) -> Iterator[int]:
     """Stages ``jobs``, yielding once per episode done."""
     workers = workers or os.cpu_count() or 1
@@ -377,7 +449,7 @@ def _stage_all(
     # processes import no torch and inherit no rayon pool.
     size = max(1, min(32, len(jobs) // (4 * workers)))
     chunks = [jobs[i : i + size] for i in range(0, len(jobs), size)]
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+    with _pool(workers, plans) as pool:
         for n in pool.map(_stage_chunk, chunks, [cfg] * len(chunks)):
             yield from [1] * n
 
@@ -413,7 +485,7 @@ def _features(cameras: dict[str, list[int]]) -> dict[str, dict[str, Any]]:
 class _Episode:
     """One kept episode, ready for the writer (picklable)."""
 
-    plan: _Plan
+    plan_index: int
     pos: int
     staged: Path
     instruction: dict[int, str]  # source task_index -> cleaned instruction
@@ -441,6 +513,12 @@ def _decide(
             task_index = z["task_index"]
             verdict = json.loads(str(z["verdict"]))
         tasks = read_tasks_cached(s.root)
+        unknown = set(task_index.tolist()) - set(tasks)
+        if unknown:
+            raise DatasetFormatError(
+                f"{s.root}: episode {ep} uses task_index {min(unknown)}, which "
+                "meta/tasks.parquet does not list"
+            )
         dropped, details = list(verdict["dropped"]), list(verdict["details"])
         refined = [cl.EXCLUDED_CAMERA] if s.exclude_cameras else []
         for ti in sorted(set(task_index.tolist())):
@@ -468,7 +546,9 @@ def _decide(
             int(ti): str(verdicts[plan.index, tasks[int(ti)]].text)
             for ti in set(task_index.tolist())
         }
-        kept.append(_Episode(plan, pos, path, instruction, sub, embodiments.index(s.embodiment)))
+        kept.append(
+            _Episode(plan.index, pos, path, instruction, sub, embodiments.index(s.embodiment))
+        )
     return kept, list(subtask_table)
 
 
@@ -494,23 +574,24 @@ def _write_episodes(
     blank = {cam: np.zeros(shape, dtype=np.uint8) for cam, shape in cameras.items()}
     frames = 0
     for e in episodes:
+        plan = _plans[e.plan_index]
         with np.load(e.staged) as z:
             unified, ustate, mask, task_index = z["unified"], z["state"], z["mask"], z["task_index"]
         length = len(unified)
-        reader = _reader(e.plan)
+        reader = _reader(plan)
         images = {
             cam: reader.images(e.pos, key, np.arange(length))
-            for key, cam in e.plan.source.cameras.items()
+            for key, cam in plan.source.cameras.items()
         }
         cam_mask = np.array([cam in images for cam in cameras] or [False])
-        ep = int(e.plan.episodes.index[e.pos])
+        ep = int(plan.episodes.index[e.pos])
         for t in range(length):
             frame: dict[str, Any] = {
                 ACTION: unified[t],
                 STATE: ustate[t],
                 ACTION_MASK: mask,
                 CAMERA_MASK: cam_mask,
-                DATASET_INDEX: np.array([e.plan.index]),
+                DATASET_INDEX: np.array([e.plan_index]),
                 EMBODIMENT_INDEX: np.array([e.embodiment]),
                 SOURCE_EPISODE: np.array([ep]),
                 SUBTASK_INDEX: e.subtask[t : t + 1],
@@ -533,10 +614,12 @@ def _write_episodes(
 
 
 def _write_shard(args: tuple[Path, str, list[_Episode], dict[str, list[int]], float]) -> int:
-    """A shard writer process: writes its episodes, then marks the shard complete."""
-    root = args[0]
-    frames = _write_episodes(*args)
-    (root.parent / f"{root.name}.done").write_text(str(frames))
+    """A shard writer process: writes its episodes next to the shard's folder, then renames
+    it into place (a shard folder is always complete)."""
+    root, rest = args[0], args[1:]
+    tmp = root.with_name(root.name + ".tmp")
+    frames = _write_episodes(tmp, *rest)
+    os.replace(tmp, root)
     return frames
 
 
@@ -626,13 +709,14 @@ def _write_sharded(
         ranges = _shard_ranges(kept, shards)
         layout_file.write_text(json.dumps(ranges))
     dirs = [partial / "shards" / f"{k:03d}" for k in range(len(ranges))]
+    dirs[0].parent.mkdir(exist_ok=True)
     todo = [
         (d, f"{repo_id}-shard{k}", kept[a:b], cameras, fps)
         for k, (d, (a, b)) in enumerate(zip(dirs, ranges, strict=True))
-        if not (d.parent / f"{d.name}.done").is_file()
+        if not d.is_dir()
     ]
     if todo:
-        with ProcessPoolExecutor(len(todo), mp_context=get_context("spawn")) as pool:
+        with _pool(len(todo), list(_plans.values())) as pool:
             for _ in _progress(pool.map(_write_shard, todo), len(todo), "writing shards", progress):
                 pass
     if root.exists():

@@ -25,12 +25,17 @@ def texture(rng: np.random.Generator, size: int) -> np.ndarray:
     return np.kron(base, np.ones((4, 4, 1), dtype=np.uint8))
 
 
-def _create(root: Path, fps: int, features: dict[str, Any], videos: bool) -> Any:
+def _create(
+    root: Path, fps: int, features: dict[str, Any], videos: bool, file_mb: float | None = None
+) -> Any:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    return LeRobotDataset.create(
+    ds = LeRobotDataset.create(
         repo_id=f"fixture/{root.name}", fps=fps, features=features, root=root, use_videos=videos
     )
+    if file_mb is not None:  # small data files: episodes spread over several
+        ds.meta.info["data_files_size_in_mb"] = file_mb
+    return ds
 
 
 def _image_feature(size: int, videos: bool) -> dict[str, Any]:
@@ -51,16 +56,18 @@ def write_libero(
     videos: bool = False,
     edit: Edit | None = None,
     cameras: tuple[str, ...] = ("image", "wrist_image"),
+    file_mb: float | None = None,
 ) -> Path:
     """A LIBERO-as-converted dataset (preset ``libero``) at ``root``; returns ``root``.
-    ``cameras`` selects which of its two views are written (``()`` for numbers only)."""
+    ``cameras`` selects which of its two views are written (``()`` for numbers only);
+    ``file_mb`` caps lerobot's data files so that episodes spread over several."""
     rng = np.random.default_rng(seed)
     feats = {
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
         **{f"observation.images.{c}": _image_feature(size, videos) for c in cameras},
     }
-    ds = _create(root, 20, feats, videos)
+    ds = _create(root, 20, feats, videos, file_mb)
     scene = texture(rng, size)
     for ep in range(episodes):
         n = length(ep) if callable(length) else length

@@ -119,10 +119,24 @@ class Episodes:
 
 
 def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
-    """The episode table of ``meta/episodes``."""
-    table = pa.concat_tables(pq.read_table(f) for f in _files(root, "meta/episodes"))
-    table = table.take(pc.sort_indices(table["episode_index"]))
+    """The episode table of ``meta/episodes``.
+
+    Raises:
+        DatasetFormatError: unreadable files or a missing column (named).
+    """
+    try:
+        table = pa.concat_tables(pq.read_table(f) for f in _files(root, "meta/episodes"))
+    except (OSError, pa.ArrowInvalid) as e:
+        raise DatasetFormatError(f"{root}: unreadable meta/episodes ({e})") from e
     cols = table.to_pydict()
+
+    def col(name: str) -> list[Any]:
+        if name not in cols:
+            raise DatasetFormatError(f"{root}: meta/episodes has no column {name!r}")
+        return cols[name]
+
+    order = np.argsort(np.asarray(col("episode_index")), kind="stable")
+    cols = {k: [v[i] for i in order] for k, v in cols.items()}
 
     def path(template: str, chunk: list[int], file: list[int], **kw: str) -> list[Path]:
         return [
@@ -135,49 +149,62 @@ def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
         if feat.get("dtype") == "video":
             v = f"videos/{key}/"
             video_file[key] = path(
-                info["video_path"], cols[v + "chunk_index"], cols[v + "file_index"], video_key=key
+                info["video_path"], col(v + "chunk_index"), col(v + "file_index"), video_key=key
             )
-            video_span[key] = np.column_stack(
-                [cols[v + "from_timestamp"], cols[v + "to_timestamp"]]
-            )
-    start = np.asarray(cols["dataset_from_index"], dtype=np.int64)
+            video_span[key] = np.column_stack([col(v + "from_timestamp"), col(v + "to_timestamp")])
+    start = np.asarray(col("dataset_from_index"), dtype=np.int64)
     return Episodes(
-        index=np.asarray(cols["episode_index"], dtype=np.int64),
+        index=np.asarray(col("episode_index"), dtype=np.int64),
         start=start,
-        length=np.asarray(cols["dataset_to_index"], dtype=np.int64) - start,
-        data_file=path(info["data_path"], cols["data/chunk_index"], cols["data/file_index"]),
+        length=np.asarray(col("dataset_to_index"), dtype=np.int64) - start,
+        data_file=path(info["data_path"], col("data/chunk_index"), col("data/file_index")),
         video_file=video_file,
         video_span=video_span,
     )
 
 
 class EpisodeReader:
-    """Reads one episode's rows at a time, keeping the last data file in memory (episodes are
-    read in order, many per file)."""
+    """Reads one episode's rows at a time. The current data file stays in memory, each column
+    read once (episodes are read in order, many per file)."""
 
     def __init__(self, root: Path, info: dict[str, Any], episodes: Episodes) -> None:
         self.root, self.info, self.episodes = root, info, episodes
-        self._cached: tuple[Path, tuple[str, ...], pa.Table] | None = None
+        self._path: Path | None = None
+        self._columns: dict[str, pa.ChunkedArray] = {}
+        self._rows: dict[int, np.ndarray] = {}  # episode index -> row positions in frame order
+
+    def _load(self, path: Path, columns: list[str]) -> None:
+        if path != self._path:
+            self._path, self._columns = path, {}
+            ids = self._read(path, ["episode_index", "frame_index"])
+            ep = ids["episode_index"].to_numpy()
+            order = np.lexsort((ids["frame_index"].to_numpy(), ep))
+            bounds = np.flatnonzero(np.diff(ep[order])) + 1
+            self._rows = {int(ep[g[0]]): g for g in np.split(order, bounds) if len(g)}
+        missing = [c for c in columns if c not in self._columns]
+        if missing:
+            table = self._read(path, missing)
+            self._columns.update({c: table[c] for c in missing})
+
+    def _read(self, path: Path, columns: list[str]) -> pa.Table:
+        try:
+            return pq.read_table(path, columns=columns)
+        except (OSError, pa.ArrowInvalid, KeyError) as e:
+            raise DatasetFormatError(f"{path}: cannot read columns {columns}: {e}") from e
 
     def rows(self, pos: int, columns: list[str]) -> pa.Table:
         """The given columns of episode ``pos`` (its position in ``episodes``), in frame order."""
         path = self.episodes.data_file[pos]
-        cols = tuple(dict.fromkeys([*columns, "episode_index", "frame_index"]))
-        if self._cached is None or self._cached[:2] != (path, cols):
-            try:
-                self._cached = (path, cols, pq.read_table(path, columns=list(cols)))
-            except (OSError, pa.ArrowInvalid, KeyError) as e:
-                raise DatasetFormatError(f"{path}: cannot read columns {list(cols)}: {e}") from e
-        table = self._cached[2]
+        self._load(path, columns)
         ep = int(self.episodes.index[pos])
-        rows = table.filter(pc.equal(table["episode_index"], ep))
-        rows = rows.take(pc.sort_indices(rows["frame_index"]))
-        if rows.num_rows != self.episodes.length[pos]:
+        rows = self._rows.get(ep, np.zeros(0, dtype=np.int64))
+        if len(rows) != self.episodes.length[pos]:
             raise DatasetFormatError(
-                f"{path}: episode {ep} has {rows.num_rows} rows, meta/episodes says "
+                f"{path}: episode {ep} has {len(rows)} rows, meta/episodes says "
                 f"{self.episodes.length[pos]}"
             )
-        return rows
+        take = pa.array(rows)
+        return pa.table({c: self._columns[c].take(take) for c in columns})
 
     def images(self, pos: int, key: str, frames: np.ndarray) -> list[np.ndarray]:
         """Frames ``frames`` (positions within the episode) of camera ``key`` as (H, W, 3)
@@ -193,7 +220,8 @@ class EpisodeReader:
 
         fps = float(self.info["fps"])
         t0 = float(self.episodes.video_span[key][pos, 0])
-        want = {int(i): t0 + int(i) / fps for i in frames}
+        want = {int(i) for i in frames}
+        last = max(want, default=-1)
         got: dict[int, np.ndarray] = {}
         with av.open(str(self.episodes.video_file[key][pos])) as container:
             stream = container.streams.video[0]
@@ -201,13 +229,12 @@ class EpisodeReader:
                 int(t0 / stream.time_base), stream=stream, any_frame=False, backward=True
             )
             for frame in container.decode(stream):
-                t = float(frame.pts * stream.time_base)
-                for i, ti in want.items():
-                    if i not in got and abs(t - ti) < 0.5 / fps:
-                        got[i] = frame.to_ndarray(format="rgb24")
-                if t > max(want.values()) + 1 / fps:
+                i = round((float(frame.pts * stream.time_base) - t0) * fps)
+                if i in want and i not in got:
+                    got[i] = frame.to_ndarray(format="rgb24")
+                if i >= last:
                     break
-        missing = sorted(set(want) - set(got))
+        missing = sorted(want - set(got))
         if missing:
             raise DatasetFormatError(
                 f"{self.episodes.video_file[key][pos]}: no video frame for episode "
@@ -228,7 +255,12 @@ def decode_png(data: bytes) -> np.ndarray:
 
 def read_tasks(root: Path) -> dict[int, str]:
     """task_index → task text, from ``meta/tasks.parquet``."""
-    table = pq.read_table(root / "meta" / "tasks.parquet")
+    try:
+        table = pq.read_table(root / "meta" / "tasks.parquet")
+    except (OSError, pa.ArrowInvalid) as e:
+        raise DatasetFormatError(f"{root}: unreadable meta/tasks.parquet ({e})") from e
+    if "task_index" not in table.column_names:
+        raise DatasetFormatError(f"{root}: meta/tasks.parquet has no task_index column")
     names = table.column_names
     # lerobot stores the task text as the pandas index column.
     text_col = next((n for n in names if n not in ("task_index",)), None)

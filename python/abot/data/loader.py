@@ -307,6 +307,7 @@ class Loader:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.sampler, self.batch_size, self.drop_last = sampler, batch_size, drop_last
+        self._base = self._consumed = 0
         self.group = group if num_workers > 0 else 1
         self._loader = DataLoader(
             _Batches(dataset),
@@ -319,12 +320,22 @@ class Loader:
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         b = self.batch_size
+        self._base, self._consumed = int(getattr(self.sampler, "_start", 0)), 0
         for big in self._loader:
             n = len(big[names.ACTION])
             for i in range(0, n, b):
                 if self.drop_last and i + b > n:
                     return
-                yield _to_torch({k: v[i : i + b] for k, v in big.items()})
+                batch = {k: v[i : i + b] for k, v in big.items()}
+                self._consumed += len(batch[names.ACTION])
+                yield _to_torch(batch)
+
+    def state_dict(self) -> dict[str, int]:
+        """The sampler's state at what this loader has handed out (workers and prefetching
+        draw ahead of it); restore with ``sampler.load_state_dict``."""
+        state = dict(self.sampler.state_dict())  # type: ignore[attr-defined]
+        state["position"] = self._base + self._consumed
+        return state
 
     def __len__(self) -> int:
         n = len(self.sampler)  # type: ignore[arg-type]

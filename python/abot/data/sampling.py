@@ -195,8 +195,10 @@ class FrameSampler(Sampler[int]):
         self._start = 0
 
     def set_epoch(self, epoch: int) -> None:
-        """Selects the epoch's stream (and restarts it)."""
-        self.epoch, self._start = epoch, 0
+        """Selects the epoch's stream, from its start when the epoch changes (the same epoch
+        keeps a position restored by :meth:`load_state_dict`)."""
+        if epoch != self.epoch:
+            self.epoch, self._start = epoch, 0
 
     def draws(self, epoch: int) -> np.ndarray:
         """This rank's indices for ``epoch`` (num_samples,)."""
@@ -217,7 +219,8 @@ class FrameSampler(Sampler[int]):
         return self.num_samples
 
     def state_dict(self) -> dict[str, int]:
-        """Epoch and position within it (draws already handed out)."""
+        """Epoch and position within it (draws handed out; with a prefetching loader use
+        :meth:`abot.data.loader.Loader.state_dict`, which counts what was consumed)."""
         return {"seed": self.seed, "epoch": self.epoch, "position": self._start}
 
     def load_state_dict(self, state: Mapping[str, int]) -> None:
