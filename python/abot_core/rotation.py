@@ -6,10 +6,10 @@ from abot_core._core.rotation import (
     matrix_to_rotvec,
     quat_to_rotvec,
     rot6d_to_rotvec,
+    rotvec_continuous,
     rotvec_to_euler,
     rotvec_to_matrix,
     rotvec_to_quat,
-    rotvec_continuous,
     rotvec_to_rot6d,
     to_rotvec,
 )

@@ -202,7 +202,10 @@ def test_rules_fire_end_to_end_and_the_report_counts_them(tmp_path, capsys):
     assert "step 9 lasts 0.3 s" in by_ep[6]["details"][0]
     assert by_ep[7]["dropped"] == [cl.ABNORMAL_LENGTH]
     assert by_ep[8]["dropped"] == [cl.MOTION_BLUR] and "wrist_image" in by_ep[8]["details"][0]
-    assert by_ep[9]["dropped"] == ["invalid_values"] and "states[12, 0] is NaN" in by_ep[9]["details"][0]
+    assert (
+        by_ep[9]["dropped"] == ["invalid_values"]
+        and "states[12, 0] is NaN" in by_ep[9]["details"][0]
+    )
     assert by_ep[0]["kept"] and by_ep[5]["kept"]
     table = capsys.readouterr().out
     assert "faulty   dropped  blank_frames" in table and "faulty   kept" in table

@@ -196,7 +196,8 @@ else:
     LeRobotDataset.save_episode = die_after(LeRobotDataset.save_episode)
 if __name__ == "__main__":
     writers = 3 if phase == "aggregate" else 1
-    c.convert([Source.from_preset("libero", sys.argv[3])], sys.argv[4], workers=1, writers=writers, progress=False)
+    src = Source.from_preset("libero", sys.argv[3])
+    c.convert([src], sys.argv[4], workers=1, writers=writers, progress=False)
 """
 
 

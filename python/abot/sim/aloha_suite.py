@@ -71,9 +71,8 @@ class AlohaEnv:
     rng: np.random.Generator = field(init=False)
 
     def __post_init__(self) -> None:
-        from dm_control import mujoco as dm_mujoco
-
         import gym_aloha
+        from dm_control import mujoco as dm_mujoco
         from gym_aloha.constants import START_ARM_POSE
         from gym_aloha.tasks.sim_end_effector import BimanualViperXEndEffectorTask
 
@@ -140,8 +139,14 @@ class AlohaEnv:
         """Judged from contacts and poses, not from gym-aloha's lenient reward."""
         c = _contacts(self.physics)
         if self.task == "transfer-cube":
-            left = any(("red_box", f"vx300s_left/{g}") in c for g in ("10_left_gripper_finger", "10_right_gripper_finger"))
-            right = any(("red_box", f"vx300s_right/{g}") in c for g in ("10_left_gripper_finger", "10_right_gripper_finger"))
+            left = any(
+                ("red_box", f"vx300s_left/{g}") in c
+                for g in ("10_left_gripper_finger", "10_right_gripper_finger")
+            )
+            right = any(
+                ("red_box", f"vx300s_right/{g}") in c
+                for g in ("10_left_gripper_finger", "10_right_gripper_finger")
+            )
             lifted = ("red_box", "table") not in c and self.physics.named.data.xpos["box"][2] > 0.1
             return left and not right and lifted
         sockets = [f"socket-{i}" for i in range(1, 5)]
@@ -156,7 +161,10 @@ class AlohaEnv:
         """The point between arm k's finger pads, in its gripper-link frame."""
         p, side = self.physics, _SIDES[k]
         link = f"vx300s_{side}/gripper_link"
-        pads = [p.named.data.geom_xpos[f"vx300s_{side}/10_{f}_gripper_finger"] for f in ("left", "right")]
+        pads = [
+            p.named.data.geom_xpos[f"vx300s_{side}/10_{f}_gripper_finger"]
+            for f in ("left", "right")
+        ]
         r = _rot(p.named.data.xquat[link])
         return r.inv().apply(np.mean(pads, axis=0) - p.named.data.xpos[link])
 
@@ -232,7 +240,11 @@ class _TransferExpert(_WaypointPolicy):
             (MAX_STEPS, r(m + [0.1, 0, 0.05]), down, 1.0),
         ]
         self.standoff = env.mocap_for_pinch(0, m + [-0.1, 0, -0.03], self.side)
-        left = [(0, lp, lr, 1.0), (180, self.standoff, self.side, 1.0), (MAX_STEPS, self.standoff, self.side, 1.0)]
+        left = [
+            (0, lp, lr, 1.0),
+            (180, self.standoff, self.side, 1.0),
+            (MAX_STEPS, self.standoff, self.side, 1.0),
+        ]
         self.hold: np.ndarray | None = None
         super().__init__([left, right])
 

@@ -26,7 +26,13 @@ TRAIN_TASKS = (
     "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
     "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
 )  # fmt: skip
-HELDOUT_TASKS = ("door-close-v3", "shelf-place-v3", "sweep-into-v3", "lever-pull-v3", "button-press-v3")
+HELDOUT_TASKS = (
+    "door-close-v3",
+    "shelf-place-v3",
+    "sweep-into-v3",
+    "lever-pull-v3",
+    "button-press-v3",
+)
 
 INSTRUCTIONS: dict[str, str] = {
     "assembly-v3": "pick up the nut and place it over the peg",

@@ -1,0 +1,85 @@
+"""The registry of simulated suites and what recording and evaluation need from them.
+
+A suite makes environments (``make(task, seed)``) exposing ``reset() -> state``,
+``step(action) -> (state, success)``, ``expert()``, ``instruction``, ``max_steps`` and the MuJoCo
+model/data for rendering; it names its tasks, cameras, fps and the action-spec preset that maps
+it into UniACT. Episode seeds come from one :class:`numpy.random.SeedSequence` per purpose, so
+recording and evaluation seeds never meet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+RECORD, EVAL = 0, 1  # seed purposes
+
+
+@dataclass(frozen=True)
+class Suite:
+    """One simulator family."""
+
+    name: str
+    fps: int
+    tasks: tuple[str, ...]
+    default_tasks: tuple[str, ...]
+    cameras: tuple[str, ...]
+    preset: str  # the source preset in abot/data/presets
+    state_dim: int
+    action_dim: int
+    make: Callable[[str, int], Any]
+    physics: Callable[[Any], tuple[Any, Any]]  # env -> (mujoco model, data)
+
+
+def _metaworld() -> Suite:
+    from abot.sim import metaworld_suite as mw
+
+    return Suite(
+        name="metaworld",
+        fps=mw.FPS,
+        tasks=tuple(mw.INSTRUCTIONS),
+        default_tasks=mw.TRAIN_TASKS,
+        cameras=mw.CAMERAS,
+        preset="metaworld",
+        state_dim=39,
+        action_dim=4,
+        make=mw.MetaWorldEnv,
+        physics=lambda env: env.physics,
+    )
+
+
+def _aloha() -> Suite:
+    from abot.sim import aloha_suite as al
+
+    return Suite(
+        name="aloha",
+        fps=al.FPS,
+        tasks=al.TASKS,
+        default_tasks=al.TASKS,
+        cameras=al.CAMERAS,
+        preset="aloha_ee",
+        state_dim=16,
+        action_dim=16,
+        make=al.AlohaEnv,
+        physics=lambda env: (env.physics.model.ptr, env.physics.data.ptr),
+    )
+
+
+SUITES: dict[str, Callable[[], Suite]] = {"metaworld": _metaworld, "aloha": _aloha}
+
+
+def get_suite(name: str) -> Suite:
+    """The suite called ``name`` (``metaworld`` or ``aloha``)."""
+    if name not in SUITES:
+        raise ValueError(f"unknown suite {name!r}; suites: {', '.join(SUITES)}")
+    return SUITES[name]()
+
+
+def episode_seed(seed: int, purpose: int, task: str, episode: int) -> int:
+    """The env seed of one episode: distinct streams per (seed, purpose, task)."""
+    task_key = int.from_bytes(task.encode()[:16].ljust(16, b"\0"), "little")
+    ss = np.random.SeedSequence([seed, purpose, task_key, episode])
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
