@@ -12,6 +12,8 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 export PYO3_PYTHON := $(abspath $(PY))
 # lerobot and huggingface_hub must never go online (nothing here can be downloaded).
 export HF_HUB_OFFLINE := 1
+# Headless MuJoCo rendering (libegl ships with the system; osmesa would need libosmesa6).
+export MUJOCO_GL ?= egl
 
 .PHONY: help demo test test-rust test-python bench lint fuzz clean
 

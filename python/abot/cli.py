@@ -55,6 +55,67 @@ def _sampling_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sim_record(args: argparse.Namespace) -> int:
+    from abot.sim.record import record
+
+    record(
+        args.suite,
+        args.tasks,
+        args.episodes,
+        args.out,
+        cameras=args.cameras,
+        size=args.size,
+        seed=args.seed,
+        keep_failures=args.keep_failures,
+        workers=args.workers,
+    )
+    return 0
+
+
+def _policy_factory(spec: str, suite: str, through_unified: bool) -> object:
+    import functools
+
+    from abot.sim import evaluate as ev
+
+    if spec == "expert":
+        base: object = ev.Expert
+    elif spec.startswith("replay:"):
+        base = functools.partial(ev.Replay.from_dataset, spec.removeprefix("replay:"))
+    else:
+        raise ValueError(
+            f"--policy {spec!r}: this build evaluates 'expert' and 'replay:DATASET'; trained "
+            "checkpoints need the AML policy package (abot.policy), which is not here yet"
+        )
+    if not through_unified:
+        return base
+    from abot.data.source import Source
+    from abot.sim.suites import get_suite
+
+    spec_ = Source.from_preset(get_suite(suite).preset, ".").spec
+    return functools.partial(ev.unified_wrapper, base, spec_)
+
+
+def _sim_eval(args: argparse.Namespace) -> int:
+    from abot.sim.evaluate import EvalConfig, evaluate
+    from abot.sim.suites import RECORD, get_suite
+
+    suite = get_suite(args.suite)
+    cfg = EvalConfig(
+        suite=args.suite,
+        tasks=tuple(args.tasks or suite.default_tasks),
+        episodes=args.episodes,
+        seed=args.seed,
+        execute=args.execute,
+        time_limit=args.time_limit,
+        size=args.size,
+        videos=args.videos,
+        purpose=RECORD if args.policy.startswith("replay:") else 1,
+    )
+    factory = _policy_factory(args.policy, args.suite, args.through_unified)
+    evaluate(cfg, factory, args.out, workers=args.workers)  # type: ignore[arg-type]
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``abot``; returns the exit status."""
     parser = argparse.ArgumentParser(prog="abot", description=__doc__)
@@ -90,6 +151,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     rep.add_argument("--out", required=True, help="folder for the PNG files")
     rep.add_argument("--single-arm-share", type=float, default=0.5)
     rep.add_argument("--budget", type=int, default=10_000, help="largest T of Coverage@T")
+    sim = sub.add_parser("sim", help="simulated sources and closed-loop evaluation")
+    simsub = sim.add_subparsers(dest="sim_command", required=True)
+    rec = simsub.add_parser("record", help="scripted experts -> a LeRobot v3.0 dataset")
+    rec.add_argument("--suite", required=True, choices=["metaworld", "aloha"])
+    rec.add_argument("--tasks", nargs="*", help="default: MetaWorld's MT10 / both ALOHA tasks")
+    rec.add_argument("--episodes", type=int, default=10, help="per task")
+    rec.add_argument("--cameras", nargs="*", help="default: the suite's first (corner / top)")
+    rec.add_argument("--size", type=int, default=128)
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--out", required=True)
+    rec.add_argument("--keep-failures", action="store_true", help="also write failed episodes")
+    rec.add_argument("--workers", type=int, default=None)
+    ev = simsub.add_parser("eval", help="closed-loop success rates of a policy")
+    ev.add_argument("--policy", required=True, help="expert or replay:DATASET")
+    ev.add_argument("--suite", required=True, choices=["metaworld", "aloha"])
+    ev.add_argument("--tasks", nargs="*")
+    ev.add_argument("--episodes", type=int, default=10, help="per task")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--execute", type=int, default=8, help="actions run per chunk (k)")
+    ev.add_argument("--time-limit", type=float, default=300.0, help="seconds per episode")
+    ev.add_argument("--size", type=int, default=128)
+    ev.add_argument("--videos", type=int, default=0, help="GIFs of the first N episodes per task")
+    ev.add_argument(
+        "--through-unified",
+        action="store_true",
+        help="route actions through to_unified -> from_unified",
+    )
+    ev.add_argument("--out", required=True, help="results folder (resumed if it exists)")
+    ev.add_argument("--workers", type=int, default=None)
     args = parser.parse_args(argv)
     try:
         if args.command == "demo":
@@ -100,7 +190,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _convert(args)
         if args.command == "sampling-report":
             return _sampling_report(args)
-    except (FileNotFoundError, ValueError) as e:
+        if args.command == "sim":
+            return _sim_record(args) if args.sim_command == "record" else _sim_eval(args)
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"abot: error: {e}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as e:

@@ -520,7 +520,8 @@ def _decide(
                 "meta/tasks.parquet does not list"
             )
         dropped, details = list(verdict["dropped"]), list(verdict["details"])
-        refined = [cl.EXCLUDED_CAMERA] if s.exclude_cameras else []
+        excluded = any(k in plan.info["features"] for k in s.exclude_cameras)
+        refined = [cl.EXCLUDED_CAMERA] if excluded else []
         for ti in sorted(set(task_index.tolist())):
             v = verdicts[plan.index, tasks[ti]]
             dropped += v.dropped

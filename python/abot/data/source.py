@@ -21,7 +21,8 @@ from abot_core.codec import ActionSpec
 PRESETS_DIR = Path(__file__).parent / "presets"
 # The explicit registry of shipped presets (name → file); `template` documents every field.
 PRESETS: dict[str, Path] = {
-    name: PRESETS_DIR / f"{name}.toml" for name in ("libero", "aloha", "template")
+    name: PRESETS_DIR / f"{name}.toml"
+    for name in ("libero", "aloha", "metaworld", "aloha_ee", "template")
 }
 
 _SOURCE_KEYS = {"embodiment", "action", "state", "cameras", "exclude_cameras", "subtasks"}
@@ -119,7 +120,8 @@ class Source:
                     f"source {self.name!r}: column {key!r} has shape {shape}, "
                     f"the spec describes {want} values"
                 )
-        for key in [*self.cameras, *self.exclude_cameras]:
+        # Excluding a view the dataset does not have is harmless; keeping one is not.
+        for key in [*self.cameras, *(k for k in self.exclude_cameras if k in feats)]:
             dtype = feats.get(key, {}).get("dtype")
             if dtype not in ("image", "video"):
                 raise SourceError(

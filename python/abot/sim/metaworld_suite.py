@@ -165,7 +165,14 @@ class MetaWorldEnv:
         from metaworld.policies import ENV_POLICY_MAP
 
         policy = ENV_POLICY_MAP[self.task]()
-        return lambda obs: np.clip(policy.get_action(obs), -1.0, 1.0)
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            with warnings.catch_warnings():
+                # Its gains are known to exceed the action range; the env clips, and so do we.
+                warnings.filterwarnings("ignore", "Constant\\(s\\) may be too high", UserWarning)
+                return np.clip(policy.get_action(obs), -1.0, 1.0)
+
+        return act
 
     @property
     def physics(self) -> tuple[Any, Any]:

@@ -1,0 +1,246 @@
+"""``abot sim record``: scripted experts → a LeRobot v3.0 dataset written by lerobot's writer.
+
+Episodes run in parallel processes (each returns its whole episode), and are written in
+(task, episode) order, so the bytes depend on the seed only. Per frame: the native
+``observation.state`` and ``action``, the chosen camera images, ``next.success``, and the task's
+instruction; ``meta/abot_sim.json`` records each episode's env seed, success and length, and how
+many failed expert episodes were left out.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from abot.sim.suites import RECORD, episode_seed, get_suite
+
+META_SIM = "meta/abot_sim.json"
+# Steps recorded after the task first succeeds, so a policy also learns to finish calmly.
+AFTER_SUCCESS = 10
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One expert rollout."""
+
+    task: str
+    index: int
+    seed: int
+    states: np.ndarray  # (T, state_dim)
+    actions: np.ndarray  # (T, action_dim)
+    success: np.ndarray  # (T,) bool: solved at or before this step
+    images: dict[str, np.ndarray]  # camera -> (T, size, size, 3) uint8
+
+
+def rollout(
+    suite_name: str, task: str, index: int, seed: int, cameras: Sequence[str], size: int
+) -> Episode:
+    """Runs the suite's expert on one seeded episode until success (+ a few steps) or the step
+    limit, rendering ``cameras`` at every step."""
+    from abot.sim.metaworld_suite import Renderer
+
+    suite = get_suite(suite_name)
+    env = suite.make(task, seed)
+    state = env.reset()
+    expert = env.expert()
+    renderer = Renderer(suite.physics(env)[0], size) if cameras else None
+    states, actions, success, frames = [], [], [], {c: [] for c in cameras}
+    done_at = None
+    for t in range(env.max_steps):
+        if renderer is not None:
+            data = suite.physics(env)[1]
+            for c in cameras:
+                frames[c].append(renderer.render(data, c))
+        action = np.asarray(expert(state), dtype=np.float64)
+        states.append(state)
+        actions.append(action)
+        state, ok = env.step(action)
+        if ok and done_at is None:
+            done_at = t
+        success.append(done_at is not None)
+        if done_at is not None and t >= done_at + AFTER_SUCCESS:
+            break
+    if renderer is not None:
+        renderer.close()
+    return Episode(
+        task,
+        index,
+        seed,
+        np.array(states),
+        np.array(actions),
+        np.array(success),
+        {c: np.array(v) for c, v in frames.items()},
+    )
+
+
+def _rollout(args: tuple[Any, ...]) -> Episode:
+    return rollout(*args)
+
+
+def record(
+    suite_name: str,
+    tasks: Sequence[str] | None,
+    episodes: int,
+    out: str | Path,
+    *,
+    cameras: Sequence[str] | None = None,
+    size: int = 128,
+    seed: int = 0,
+    keep_failures: bool = False,
+    workers: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Records ``episodes`` expert episodes of each task into a new dataset at ``out``.
+
+    Returns the summary stored in ``meta/abot_sim.json``.
+
+    Raises:
+        ValueError: unknown suite, tasks or cameras; ``out`` exists; nothing succeeded.
+        RuntimeError: offscreen rendering is unavailable (the message says what to install).
+    """
+    suite = get_suite(suite_name)
+    tasks = list(tasks or suite.default_tasks)
+    bad = [t for t in tasks if t not in suite.tasks]
+    if bad:
+        raise ValueError(f"unknown {suite.name} tasks {bad}; e.g. {', '.join(suite.tasks[:4])}")
+    cameras = list(cameras if cameras is not None else suite.cameras[:1])
+    bad = [c for c in cameras if c not in suite.cameras]
+    if bad:
+        raise ValueError(f"unknown {suite.name} cameras {bad}; cameras: {', '.join(suite.cameras)}")
+    if episodes < 1 or size < 8:
+        raise ValueError(f"need episodes >= 1 and size >= 8, got {episodes} and {size}")
+    out = Path(out)
+    if out.exists():
+        raise ValueError(f"{out} already exists; choose another --out or remove it")
+    jobs = [
+        (suite.name, t, i, episode_seed(seed, RECORD, t, i), cameras, size)
+        for t in tasks
+        for i in range(episodes)
+    ]
+    t0 = time.perf_counter()
+    results = list(_run_all(jobs, workers, progress))
+    seconds = time.perf_counter() - t0
+    kept = [e for e in results if keep_failures or e.success[-1]]
+    if not kept:
+        raise ValueError("no expert episode succeeded; nothing to write")
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    _write(tmp, suite, kept, cameras, size)
+    summary = {
+        "suite": suite.name,
+        "seed": seed,
+        "size": size,
+        "cameras": cameras,
+        "episodes": [
+            {
+                "task": e.task,
+                "index": e.index,
+                "seed": e.seed,
+                "success": bool(e.success[-1]),
+                "length": len(e.actions),
+            }
+            for e in kept
+        ],
+        "per_task": {
+            t: {
+                "attempted": sum(e.task == t for e in results),
+                "succeeded": sum(e.task == t and bool(e.success[-1]) for e in results),
+            }
+            for t in tasks
+        },
+        "failed_left_out": 0 if keep_failures else sum(not e.success[-1] for e in results),
+        "env_steps": int(sum(len(e.actions) for e in results)),
+        "seconds": seconds,
+    }
+    (tmp / META_SIM).write_text(json.dumps(summary, indent=1))
+    os.replace(tmp, out)
+    if progress:
+        for t, c in summary["per_task"].items():
+            print(f"{t:32} {c['succeeded']}/{c['attempted']} expert successes")
+        print(
+            f"wrote {out}: {len(kept)} episodes, {summary['failed_left_out']} failed ones left "
+            f"out; {summary['env_steps'] / seconds:.0f} env steps/s",
+            file=sys.stderr,
+        )
+    return summary
+
+
+def _run_all(jobs: list[tuple[Any, ...]], workers: int | None, progress: bool) -> Any:
+    workers = workers or os.cpu_count() or 1
+    it: Any
+    if workers <= 1 or len(jobs) == 1:
+        it = map(_rollout, jobs)
+        pool = None
+    else:
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"))
+        it = pool.map(_rollout, jobs)
+    try:
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(jobs), desc="episodes", unit="ep", file=sys.stderr)
+        yield from it
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def _write(root: Path, suite: Any, episodes: list[Episode], cameras: list[str], size: int) -> None:
+    import datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from abot.sim import aloha_suite, metaworld_suite
+
+    instructions = {**metaworld_suite.INSTRUCTIONS, **aloha_suite.INSTRUCTIONS}
+    datasets.disable_progress_bars()
+    features: dict[str, Any] = {
+        "observation.state": {"dtype": "float64", "shape": (suite.state_dim,), "names": None},
+        "action": {"dtype": "float64", "shape": (suite.action_dim,), "names": None},
+        "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+    }
+    for c in cameras:
+        features[f"observation.images.{c}"] = {
+            "dtype": "image",
+            "shape": (size, size, 3),
+            "names": ["height", "width", "channel"],
+        }
+    ds = LeRobotDataset.create(
+        repo_id=f"abot/{root.name.removesuffix('.partial')}",
+        fps=suite.fps,
+        features=features,
+        root=root,
+        use_videos=False,
+        robot_type=suite.name,
+        image_writer_threads=4 if cameras else 0,
+    )
+    for e in episodes:
+        for t in range(len(e.actions)):
+            frame: dict[str, Any] = {
+                "observation.state": e.states[t],
+                "action": e.actions[t],
+                "next.success": np.array([e.success[t]]),
+                "task": instructions[e.task],
+            }
+            for c in cameras:
+                frame[f"observation.images.{c}"] = e.images[c][t]
+            ds.add_frame(frame)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
+            warnings.filterwarnings(
+                "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
+            )
+            ds.save_episode()
+    ds.finalize()

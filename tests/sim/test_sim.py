@@ -1,0 +1,213 @@
+"""Simulated sources and the closed-loop harness: recording through lerobot's writer, conversion
+with the presets, replay reproducing the recorded outcomes (the loop and the action conversion
+are right), the expert through to_unified -> from_unified, and the harness's robustness."""
+
+import json
+
+import numpy as np
+import pytest
+
+from abot.data.convert import convert
+from abot.data.lerobot_io import fixed_list, read_columns, read_info
+from abot.data.source import Source
+from abot.sim import evaluate as ev
+from abot.sim.record import META_SIM, record
+from abot.sim.suites import EVAL, RECORD, episode_seed, get_suite
+
+MW_TASKS = ("reach-v3", "drawer-open-v3", "push-v3")
+
+
+@pytest.fixture(scope="module")
+def metaworld_rec(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mw") / "rec"
+    record("metaworld", MW_TASKS[:2], 2, out, size=48, seed=3, workers=2, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def aloha_rec(tmp_path_factory):
+    out = tmp_path_factory.mktemp("al") / "rec"
+    record(
+        "aloha",
+        ["transfer-cube"],
+        2,
+        out,
+        size=48,
+        seed=1,
+        keep_failures=True,
+        workers=2,
+        progress=False,
+    )
+    return out
+
+
+def replay_metaworld():
+    return ev.Replay.from_dataset(_paths["metaworld"])
+
+
+def replay_aloha():
+    return ev.Replay.from_dataset(_paths["aloha"])
+
+
+_paths = {}
+
+
+def test_metaworld_recording_is_a_lerobot_dataset_that_converts(metaworld_rec, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("abot/rec", root=metaworld_rec)
+    meta = json.loads((metaworld_rec / META_SIM).read_text())
+    assert ds.num_episodes == len(meta["episodes"]) == 4 and meta["failed_left_out"] == 0
+    assert read_info(metaworld_rec)["fps"] == 80
+    item = ds[0]
+    assert item["observation.state"].shape == (39,) and item["action"].shape == (4,)
+    assert item["observation.images.corner"].shape == (3, 48, 48)
+    assert item["task"] == "move the gripper to the goal"
+    assert {e["task"] for e in meta["episodes"]} == set(MW_TASKS[:2])
+    out = tmp_path / "uni"
+    report = convert(
+        [Source.from_preset("metaworld", metaworld_rec)], out, workers=1, progress=False
+    )
+    assert report.to_dict()["datasets"]["rec"]["kept"] == 4
+    u = fixed_list(read_columns(out, ["action"]), "action")
+    a = fixed_list(read_columns(metaworld_rec, ["action"]), "action")
+    # Base-frame position deltas under a fixed orientation R = rotvec (0, pi/2, 0): R^T 0.01 a.
+    from scipy.spatial.transform import Rotation
+
+    r = Rotation.from_rotvec([0, np.pi / 2, 0])
+    assert np.abs(u[:, 7:10] - r.inv().apply(0.01 * a[:, :3])).max() <= 1e-12
+    assert np.abs(u[:, 13] - (a[:, 3] + 1) / 2).max() <= 1e-12 and (u[:, 10:13] == 0).all()
+
+
+def test_recording_is_deterministic_per_seed(tmp_path):
+    a = record(
+        "metaworld", ["push-v3"], 1, tmp_path / "a", cameras=[], seed=5, workers=1, progress=False
+    )
+    b = record(
+        "metaworld", ["push-v3"], 1, tmp_path / "b", cameras=[], seed=5, workers=1, progress=False
+    )
+    ta = read_columns(tmp_path / "a", ["action", "observation.state"])
+    tb = read_columns(tmp_path / "b", ["action", "observation.state"])
+    assert ta.equals(tb) and a["episodes"] == b["episodes"]
+    with pytest.raises(ValueError, match="already exists"):
+        record("metaworld", ["push-v3"], 1, tmp_path / "a", cameras=[], progress=False)
+    with pytest.raises(ValueError, match=r"unknown metaworld tasks \['fly-v3'\]"):
+        record("metaworld", ["fly-v3"], 1, tmp_path / "c", progress=False)
+
+
+@pytest.mark.parametrize("suite", ["metaworld", "aloha"])
+def test_replaying_recorded_actions_reproduces_the_recorded_outcomes(
+    suite, metaworld_rec, aloha_rec, tmp_path
+):
+    root = metaworld_rec if suite == "metaworld" else aloha_rec
+    _paths[suite] = root
+    meta = json.loads((root / META_SIM).read_text())
+    tasks = tuple(sorted({e["task"] for e in meta["episodes"]}))
+    per_task = max(e["index"] for e in meta["episodes"]) + 1
+    cfg = ev.EvalConfig(suite, tasks, per_task, seed=meta["seed"], execute=1, purpose=RECORD)
+    factory = replay_metaworld if suite == "metaworld" else replay_aloha
+    summary = ev.evaluate(cfg, factory, tmp_path / "ev", workers=1, progress=False)
+    got = {
+        (r["task"], r["episode"]): r
+        for r in map(json.loads, (tmp_path / "ev" / ev.RESULTS).read_text().splitlines())
+    }
+    for e in meta["episodes"]:
+        r = got[e["task"], e["index"]]
+        assert r["seed"] == e["seed"]
+        assert r["success"] == e["success"], (e, r)
+        if e["success"]:  # solved no later than when it was recorded
+            assert r["steps"] <= e["length"]
+    assert summary["overall"]["episodes"] == len(meta["episodes"])
+
+
+def test_expert_through_the_unified_space_keeps_its_success(tmp_path):
+    spec = Source.from_preset("metaworld", ".").spec
+    cfg = ev.EvalConfig("metaworld", MW_TASKS, 5, seed=11, execute=1)
+    native = ev.evaluate(cfg, ev.Expert, tmp_path / "native", workers=2, progress=False)
+    import functools
+
+    through = functools.partial(ev.unified_wrapper, ev.Expert, spec)
+    unified = ev.evaluate(cfg, through, tmp_path / "unified", workers=2, progress=False)
+    n, u = native["overall"]["rate"], unified["overall"]["rate"]
+    assert n >= 0.9 and u >= 0.95 * n, (native, unified)
+
+
+def test_aloha_expert_through_the_unified_space_behaves_the_same(tmp_path):
+    import functools
+
+    spec = Source.from_preset("aloha_ee", ".").spec
+    cfg = ev.EvalConfig("aloha", ("transfer-cube",), 2, seed=2, execute=1)
+    native = ev.evaluate(cfg, ev.Expert, tmp_path / "n", workers=2, progress=False)
+    through = functools.partial(ev.unified_wrapper, ev.Expert, spec)
+    unified = ev.evaluate(cfg, through, tmp_path / "u", workers=2, progress=False)
+    a = [json.loads(x) for x in (tmp_path / "n" / ev.RESULTS).read_text().splitlines()]
+    b = {
+        (r["task"], r["episode"]): r
+        for r in map(json.loads, (tmp_path / "u" / ev.RESULTS).read_text().splitlines())
+    }
+    for r in a:  # quaternion targets round-trip to 1e-9: the same outcome, episode by episode
+        assert b[r["task"], r["episode"]]["success"] == r["success"]
+    assert native["overall"]["successes"] == unified["overall"]["successes"]
+
+
+class Crashing:
+    def reset(self, task, instruction, seed):
+        self.t = 0
+
+    def act(self, observation):
+        self.t += 1
+        if self.t > 3:
+            raise RuntimeError("boom")
+        return np.zeros((1, 4))
+
+
+class NaNs(Crashing):
+    def act(self, observation):
+        return np.full((2, 4), np.nan)
+
+
+class WrongShape(Crashing):
+    def act(self, observation):
+        return np.zeros((1, 5))
+
+
+class Slow(Crashing):
+    def act(self, observation):
+        import time
+
+        time.sleep(0.05)
+        return np.zeros((1, 4))
+
+
+def test_faulty_policies_fail_their_episode_with_a_reason_and_runs_resume(tmp_path):
+    cfg = ev.EvalConfig("metaworld", ("reach-v3",), 1, execute=1)
+    reasons = {}
+    for name, policy in (("crash", Crashing), ("nan", NaNs), ("shape", WrongShape)):
+        s = ev.evaluate(cfg, policy, tmp_path / name, workers=1, progress=False)
+        assert s["overall"]["successes"] == 0
+        reasons[name] = next(iter(s["overall"]["failures"]))
+    assert reasons == {
+        "crash": "policy raised RuntimeError: boom",
+        "nan": "policy returned non-finite actions",
+        "shape": "policy returned shape (1, 5), expected (K, 4)",
+    }
+    slow = ev.EvalConfig("metaworld", ("reach-v3",), 1, execute=1, time_limit=0.3)
+    s = ev.evaluate(slow, Slow, tmp_path / "slow", workers=1, progress=False)
+    assert next(iter(s["overall"]["failures"])) == "time limit of 0.3 s"
+    # Resume: a longer run into the same folder only adds the missing episodes.
+    more = ev.EvalConfig("metaworld", ("reach-v3",), 3, execute=1)
+    ev.evaluate(more, ev.Expert, tmp_path / "crash", workers=1, progress=False)
+    lines = (tmp_path / "crash" / ev.RESULTS).read_text().splitlines()
+    assert len(lines) == 3 and not json.loads(lines[0])["success"]
+
+
+def test_wilson_interval_and_seed_streams():
+    lo, hi = ev.wilson(5, 10)
+    assert (round(lo, 4), round(hi, 4)) == (0.2366, 0.7634)  # textbook values
+    lo, hi = ev.wilson(0, 10)
+    assert lo == 0.0 and round(hi, 4) == 0.2775
+    assert ev.wilson(10, 10)[1] == pytest.approx(1.0)
+    for task in get_suite("metaworld").default_tasks:
+        rec = {episode_seed(0, RECORD, task, i) for i in range(200)}
+        evs = {episode_seed(0, EVAL, task, i) for i in range(200)}
+        assert not rec & evs and len(rec) == 200
