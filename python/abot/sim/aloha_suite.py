@@ -35,7 +35,12 @@ _XML = {
 }
 _SIDES = ("left", "right")
 # Where the left pinch point takes the cube, relative to the right one's.
-TAKE = np.array([0.01, 0.0, -0.015])
+TAKE = np.array([0.01, 0.0, -0.025])
+# Pitch of the right gripper onto the cube (degrees) and the depth of its pinch point below the
+# cube's centre (m).
+PITCH, DEPTH = 70.0, 0.002
+# Where the left pinch point grasps the socket, relative to its centre.
+SOCKET_GRIP = (0.02, 0.0, 0.0)
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -178,7 +183,7 @@ class AlohaEnv:
         self._offsets = [self.pinch_offset(k) for k in range(2)]
         if self.task == "transfer-cube":
             return _TransferExpert(self)
-        return _WaypointPolicy(_insertion_plan(self))
+        return _InsertionExpert(self)
 
 
 class _WaypointPolicy:
@@ -221,7 +226,7 @@ class _TransferExpert(_WaypointPolicy):
         box = env.physics.named.data.xpos["box"].copy()
         (lp, lr), (rp, rr) = _home(env)
         m = np.array([0.0, 0.5, 0.25])
-        down = Rotation.from_euler("y", -60, degrees=True) * rr
+        down = Rotation.from_euler("y", -PITCH, degrees=True) * rr
         self.side = lr
 
         def r(point: np.ndarray) -> np.ndarray:
@@ -230,8 +235,8 @@ class _TransferExpert(_WaypointPolicy):
         right = [
             (0, rp, rr, 1.0),
             (80, r(box + [0, 0, 0.08]), down, 1.0),
-            (120, r(box + [0, 0, -0.004]), down, 1.0),
-            (150, r(box + [0, 0, -0.004]), down, 0.0),
+            (120, r(box + [0, 0, -DEPTH]), down, 1.0),
+            (150, r(box + [0, 0, -DEPTH]), down, 0.0),
             (170, r(box + [0, 0, 0.06]), down, 0.0),
             (220, r(m), down, 0.0),
             (self.RELEASE, r(m), down, 0.0),
@@ -268,30 +273,68 @@ class _TransferExpert(_WaypointPolicy):
         return a
 
 
-def _insertion_plan(env: AlohaEnv) -> list[list[tuple[int, np.ndarray, Rotation, float]]]:
-    peg = env.physics.named.data.xpos["peg"].copy()
-    socket = env.physics.named.data.xpos["socket"].copy()
-    (lp, lr), (rp, rr) = _home(env)
-    meet = np.array([0.0, 0.5, 0.15])
-    lift = 0.0
-    down_r = rr * Rotation.from_euler("y", -60, degrees=True)
-    down_l = lr * Rotation.from_euler("y", 60, degrees=True)
-    right = [
-        (0, rp, rr, 1.0),
-        (120, peg + [0, 0, 0.08], down_r, 1.0),
-        (170, peg + [0, 0, -0.03], down_r, 1.0),
-        (220, peg + [0, 0, -0.03], down_r, 0.0),
-        (285, meet + [0.1, 0, lift], rr, 0.0),
-        (340, meet + [0.05, 0, lift], rr, 0.0),
-        (MAX_STEPS, meet + [0.05, 0, lift], rr, 0.0),
-    ]
-    left = [
-        (0, lp, lr, 1.0),
-        (120, socket + [0, 0, 0.08], down_l, 1.0),
-        (170, socket + [0, 0, -0.03], down_l, 1.0),
-        (220, socket + [0, 0, -0.03], down_l, 0.0),
-        (285, meet + [-0.1, 0, 0], lr, 0.0),
-        (340, meet + [-0.05, 0, 0], lr, 0.0),
-        (MAX_STEPS, meet + [-0.05, 0, 0], lr, 0.0),
-    ]
-    return [left, right]
+class _InsertionExpert(_WaypointPolicy):
+    """Both arms grasp from above (right: the peg near its +x end; left: the socket near its -x
+    end), lift to face each other at the meeting point; from ``ALIGN`` on the right arm is servoed
+    from the measured peg and socket poses so the peg's axis meets the socket's, then pushes the
+    peg in along -x."""
+
+    ALIGN, INSERT, DONE = 230, 270, 340
+
+    def __init__(self, env: AlohaEnv) -> None:
+        self.env = env
+        phys = env.physics.named.data
+        peg, socket = phys.xpos["peg"].copy(), phys.xpos["socket"].copy()
+        (lp, lr), (rp, rr) = _home(env)
+        self.meet = np.array([0.0, 0.5, 0.15])
+        self.down_r = Rotation.from_euler("y", -PITCH, degrees=True) * rr
+        down_l = Rotation.from_euler("y", PITCH, degrees=True) * lr
+        self.grip_r, grip_l = np.array([0.03, 0, -DEPTH]), np.array(SOCKET_GRIP)
+
+        def r(point: np.ndarray) -> np.ndarray:
+            return env.mocap_for_pinch(1, point, self.down_r)
+
+        def left(point: np.ndarray) -> np.ndarray:
+            return env.mocap_for_pinch(0, point, down_l)
+
+        m = self.meet
+        lift_r = m + [0.14, 0, 0] + self.grip_r
+        lift_l = m + [-0.06, 0, 0] + grip_l
+        right = [
+            (0, rp, rr, 1.0),
+            (90, r(peg + self.grip_r + [0, 0, 0.08]), self.down_r, 1.0),
+            (130, r(peg + self.grip_r), self.down_r, 1.0),
+            (160, r(peg + self.grip_r), self.down_r, 0.0),
+            (self.ALIGN, r(lift_r), self.down_r, 0.0),
+            (MAX_STEPS, r(lift_r), self.down_r, 0.0),
+        ]
+        left_plan = [
+            (0, lp, lr, 1.0),
+            (90, left(socket + grip_l + [0, 0, 0.08]), down_l, 1.0),
+            (130, left(socket + grip_l), down_l, 1.0),
+            (160, left(socket + grip_l), down_l, 0.0),
+            (self.ALIGN, left(lift_l), down_l, 0.0),
+            (MAX_STEPS, left(lift_l), down_l, 0.0),
+        ]
+        super().__init__([left_plan, right])
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        t = self.t
+        a = super().__call__(obs)
+        if t < self.ALIGN:
+            return a
+        phys = self.env.physics.named.data
+        peg, socket = phys.xpos["peg"].copy(), phys.xpos["socket"].copy()
+        pads = np.mean(
+            [phys.geom_xpos[f"vx300s_right/10_{f}_gripper_finger"] for f in ("left", "right")],
+            axis=0,
+        )
+        # Where the peg's centre should be: on the socket's axis, 14 cm out, then pushed in
+        # until its tip is 4 cm inside (the pin starts 2 cm in).
+        f = np.clip((t - self.INSERT) / (self.DONE - self.INSERT), 0.0, 1.0)
+        want = socket + [0.14 - f * 0.08, 0, 0]
+        pinch = want + (pads - peg)  # keep the grasp as it is
+        a[8:11] = self.env.mocap_for_pinch(1, pinch, self.down_r)
+        return a
+
+
