@@ -15,7 +15,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from abot.data.source import Source
 from abot.sim import evaluate as ev
-from abot.sim.metaworld_suite import Renderer
+from abot.sim.render import Renderer
 from abot.sim.suites import get_suite
 
 

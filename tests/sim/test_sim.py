@@ -211,3 +211,33 @@ def test_wilson_interval_and_seed_streams():
         rec = {episode_seed(0, RECORD, task, i) for i in range(200)}
         evs = {episode_seed(0, EVAL, task, i) for i in range(200)}
         assert not rec & evs and len(rec) == 200
+
+
+def test_all_fifty_metaworld_tasks_have_an_expert_and_a_clean_instruction():
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from abot.data.cleaning import CleaningConfig, check_instruction
+    from abot.sim import metaworld_suite as mw
+
+    assert set(mw.INSTRUCTIONS) == set(ENV_POLICY_MAP) and len(mw.INSTRUCTIONS) == 50
+    assert not set(mw.TRAIN_TASKS) & set(mw.HELDOUT_TASKS) and len(mw.TRAIN_TASKS) == 10
+    cfg = CleaningConfig()
+    for task, text in mw.INSTRUCTIONS.items():
+        v = check_instruction(text, cfg)
+        assert v.text == text, (task, v)  # kept unchanged by our own cleaning rules
+
+
+def test_unavailable_rendering_says_what_to_install(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "MUJOCO_GL": "bogus"}
+    run = subprocess.run(
+        [sys.executable, "-m", "abot", "sim", "record", "--suite", "metaworld", "--tasks",
+         "reach-v3", "--episodes", "1", "--out", str(tmp_path / "x")],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert run.returncode == 2, run.stderr[-2000:]
+    assert "MUJOCO_GL='bogus' is not one of egl, osmesa, glfw" in run.stderr
+    assert "apt-get install -y libosmesa6" in run.stderr

@@ -336,5 +336,3 @@ class _InsertionExpert(_WaypointPolicy):
         pinch = want + (pads - peg)  # keep the grasp as it is
         a[8:11] = self.env.mocap_for_pinch(1, pinch, self.down_r)
         return a
-
-

@@ -29,6 +29,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from abot.sim.render import check_rendering
 from abot.sim.suites import EVAL, episode_seed, get_suite
 
 RESULTS = "results.jsonl"
@@ -138,7 +139,7 @@ def run_episode(
     cfg: EvalConfig, make_policy: Callable[[], Policy], task: str, index: int, out: Path | None
 ) -> dict[str, Any]:
     """One closed-loop episode; never raises for policy faults (they fail the episode)."""
-    from abot.sim.metaworld_suite import Renderer
+    from abot.sim.render import Renderer
 
     suite = get_suite(cfg.suite)
     seed = episode_seed(cfg.seed, cfg.purpose, task, index)
@@ -223,6 +224,7 @@ def evaluate(
     bad = [t for t in cfg.tasks if t not in suite.tasks]
     if bad:
         raise ValueError(f"unknown {suite.name} tasks {bad}")
+    check_rendering()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     results_file = out / RESULTS

@@ -12,7 +12,6 @@ Native interface, as the env applies it:
 
 from __future__ import annotations
 
-import os
 import warnings
 from dataclasses import dataclass
 from typing import Any
@@ -87,9 +86,8 @@ INSTRUCTIONS: dict[str, str] = {
     "window-open-v3": "slide the window open",
 }
 
+# The corner views render upside down; abot.sim.render flips them.
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
-# These render upside down; flipped on both axes.
-_FLIPPED = {"corner", "corner2", "corner3", "corner4"}
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -98,35 +96,6 @@ def check_tasks(tasks: list[str]) -> list[str]:
     if bad:
         raise ValueError(f"unknown MetaWorld tasks {bad}; e.g. {', '.join(TRAIN_TASKS[:4])}")
     return tasks
-
-
-class Renderer:
-    """Offscreen camera images of a MuJoCo model at a fixed size, fast settings (no multisample
-    anti-aliasing, no shadows or reflections)."""
-
-    def __init__(self, model: Any, size: int) -> None:
-        import mujoco
-
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        model.vis.quality.offsamples = 0
-        try:
-            self._r = mujoco.Renderer(model, size, size)
-        except Exception as e:  # mujoco raises plain Exceptions for GL failures
-            raise RuntimeError(
-                f"offscreen rendering failed ({e}); set MUJOCO_GL=egl (needs libegl1) or "
-                "MUJOCO_GL=osmesa (apt-get install -y libosmesa6)"
-            ) from e
-        self._flags = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION)
-
-    def render(self, data: Any, camera: str) -> np.ndarray:
-        self._r.update_scene(data, camera=camera)
-        for f in self._flags:
-            self._r.scene.flags[f] = False
-        img = self._r.render()
-        return img[::-1, ::-1].copy() if camera in _FLIPPED else img
-
-    def close(self) -> None:
-        self._r.close()
 
 
 @dataclass

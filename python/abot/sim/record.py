@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from abot.sim.render import check_rendering
 from abot.sim.suites import RECORD, episode_seed, get_suite
 
 META_SIM = "meta/abot_sim.json"
@@ -49,7 +50,7 @@ def rollout(
 ) -> Episode:
     """Runs the suite's expert on one seeded episode until success (+ a few steps) or the step
     limit, rendering ``cameras`` at every step."""
-    from abot.sim.metaworld_suite import Renderer
+    from abot.sim.render import Renderer
 
     suite = get_suite(suite_name)
     env = suite.make(task, seed)
@@ -124,6 +125,7 @@ def record(
     out = Path(out)
     if out.exists():
         raise ValueError(f"{out} already exists; choose another --out or remove it")
+    check_rendering()
     jobs = [
         (suite.name, t, i, episode_seed(seed, RECORD, t, i), cameras, size)
         for t in tasks
