@@ -41,6 +41,7 @@ TAKE = np.array([0.01, 0.0, -0.025])
 PITCH, DEPTH = 70.0, 0.002
 # Where the left pinch point grasps the socket, relative to its centre.
 SOCKET_GRIP = (0.02, 0.0, 0.0)
+PEG_GRIP = (0.03, 0.0, -0.002)
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -289,7 +290,7 @@ class _InsertionExpert(_WaypointPolicy):
         self.meet = np.array([0.0, 0.5, 0.15])
         self.down_r = Rotation.from_euler("y", -PITCH, degrees=True) * rr
         down_l = Rotation.from_euler("y", PITCH, degrees=True) * lr
-        self.grip_r, grip_l = np.array([0.03, 0, -DEPTH]), np.array(SOCKET_GRIP)
+        self.grip_r, grip_l = np.array(PEG_GRIP), np.array(SOCKET_GRIP)
 
         def r(point: np.ndarray) -> np.ndarray:
             return env.mocap_for_pinch(1, point, self.down_r)

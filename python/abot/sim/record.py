@@ -44,6 +44,10 @@ class Episode:
     success: np.ndarray  # (T,) bool: solved at or before this step
     images: dict[str, np.ndarray]  # camera -> (T, size, size, 3) uint8
 
+    @property
+    def solved(self) -> bool:
+        return bool(len(self.success) and self.success[-1])
+
 
 def rollout(
     suite_name: str, task: str, index: int, seed: int, cameras: Sequence[str], size: int
@@ -65,9 +69,13 @@ def rollout(
             for c in cameras:
                 frames[c].append(renderer.render(data, c))
         action = np.asarray(expert(state), dtype=np.float64)
+        try:
+            next_state, ok = env.step(action)
+        except Exception:  # a diverging simulation ends the episode as a failure
+            break
         states.append(state)
         actions.append(action)
-        state, ok = env.step(action)
+        state = next_state
         if ok and done_at is None:
             done_at = t
         success.append(done_at is not None)
@@ -75,6 +83,7 @@ def rollout(
             break
     if renderer is not None:
         renderer.close()
+    frames = {c: v[: len(actions)] for c, v in frames.items()}
     return Episode(
         task,
         index,
@@ -134,7 +143,7 @@ def record(
     t0 = time.perf_counter()
     results = list(_run_all(jobs, workers, progress))
     seconds = time.perf_counter() - t0
-    kept = [e for e in results if keep_failures or e.success[-1]]
+    kept = [e for e in results if (keep_failures and len(e.actions)) or e.solved]
     if not kept:
         raise ValueError("no expert episode succeeded; nothing to write")
     tmp = out.with_name(out.name + ".partial")
@@ -151,7 +160,7 @@ def record(
                 "task": e.task,
                 "index": e.index,
                 "seed": e.seed,
-                "success": bool(e.success[-1]),
+                "success": e.solved,
                 "length": len(e.actions),
             }
             for e in kept
@@ -159,11 +168,11 @@ def record(
         "per_task": {
             t: {
                 "attempted": sum(e.task == t for e in results),
-                "succeeded": sum(e.task == t and bool(e.success[-1]) for e in results),
+                "succeeded": sum(e.task == t and e.solved for e in results),
             }
             for t in tasks
         },
-        "failed_left_out": 0 if keep_failures else sum(not e.success[-1] for e in results),
+        "failed_left_out": len(results) - len(kept),
         "env_steps": int(sum(len(e.actions) for e in results)),
         "seconds": seconds,
     }
