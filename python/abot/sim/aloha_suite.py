@@ -41,7 +41,7 @@ TAKE = np.array([0.01, 0.0, -0.025])
 PITCH, DEPTH = 70.0, 0.002
 # Where the left pinch point grasps the socket, relative to its centre.
 SOCKET_GRIP = (0.02, 0.0, 0.0)
-PEG_GRIP = (0.03, 0.0, -0.002)
+PEG_GRIP = (0.0, 0.0, 0.004)
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -299,7 +299,7 @@ class _InsertionExpert(_WaypointPolicy):
             return env.mocap_for_pinch(0, point, down_l)
 
         m = self.meet
-        lift_r = m + [0.14, 0, 0] + self.grip_r
+        lift_r = m + [0.20, 0, 0] + self.grip_r
         lift_l = m + [-0.06, 0, 0] + grip_l
         right = [
             (0, rp, rr, 1.0),
@@ -317,6 +317,9 @@ class _InsertionExpert(_WaypointPolicy):
             (self.ALIGN, left(lift_l), down_l, 0.0),
             (MAX_STEPS, left(lift_l), down_l, 0.0),
         ]
+        self.last: np.ndarray | None = None
+        self.bias = np.zeros(3)
+        self.start: int | None = None
         super().__init__([left_plan, right])
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -332,8 +335,18 @@ class _InsertionExpert(_WaypointPolicy):
         )
         # Where the peg's centre should be: on the socket's axis, 14 cm out, then pushed in
         # until its tip is 4 cm inside (the pin starts 2 cm in).
-        f = np.clip((t - self.INSERT) / (self.DONE - self.INSERT), 0.0, 1.0)
-        want = socket + [0.14 - f * 0.08, 0, 0]
-        pinch = want + (pads - peg)  # keep the grasp as it is
-        a[8:11] = self.env.mocap_for_pinch(1, pinch, self.down_r)
+        # Align 8 cm outside the socket's mouth, then push in once the axes meet.
+        err = np.abs((peg - socket)[1:]).max()
+        if self.start is None and err < 0.006 and t >= self.INSERT:
+            self.start = t
+        f = 0.0 if self.start is None else min(1.0, (t - self.start) / 60)
+        want = socket + [0.20 - f * 0.14, 0, 0]
+        # Keep the grasp as it is; the integral term takes out the weld's steady lag.
+        self.bias = np.clip(self.bias + 0.05 * (want - peg), -0.05, 0.05)
+        pinch = want + (pads - peg) + self.bias
+        target = self.env.mocap_for_pinch(1, pinch, self.down_r)
+        # Move the target at most 4 mm per step: jumps throw the peg out of the grasp.
+        last = self.last if self.last is not None else a[8:11]
+        self.last = last + np.clip(target - last, -0.004, 0.004)
+        a[8:11] = self.last
         return a
