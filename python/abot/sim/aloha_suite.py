@@ -230,15 +230,19 @@ class _TransferExpert(_WaypointPolicy):
         down = Rotation.from_euler("y", -PITCH, degrees=True) * rr
         self.side = lr
 
-        def r(point: np.ndarray) -> np.ndarray:
-            return env.mocap_for_pinch(1, point, down)
+        # Turn the wrist towards the cube as seen from the right arm's base.
+        v = box - env.physics.named.data.xpos["vx300s_right"]
+        grasp = Rotation.from_euler("z", np.arctan2(-v[1], -v[0])) * down
+
+        def r(point: np.ndarray, rot: Rotation = down) -> np.ndarray:
+            return env.mocap_for_pinch(1, point, rot)
 
         right = [
             (0, rp, rr, 1.0),
-            (80, r(box + [0, 0, 0.08]), down, 1.0),
-            (120, r(box + [0, 0, -DEPTH]), down, 1.0),
-            (150, r(box + [0, 0, -DEPTH]), down, 0.0),
-            (170, r(box + [0, 0, 0.06]), down, 0.0),
+            (80, r(box + [0, 0, 0.08], grasp), grasp, 1.0),
+            (120, r(box + [0, 0, -DEPTH], grasp), grasp, 1.0),
+            (150, r(box + [0, 0, -DEPTH], grasp), grasp, 0.0),
+            (170, r(box + [0, 0, 0.06], grasp), grasp, 0.0),
             (220, r(m), down, 0.0),
             (self.RELEASE, r(m), down, 0.0),
             (self.RELEASE + 10, r(m), down, 1.0),
