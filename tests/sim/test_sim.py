@@ -29,7 +29,7 @@ def aloha_rec(tmp_path_factory):
     out = tmp_path_factory.mktemp("al") / "rec"
     record(
         "aloha",
-        ["transfer-cube"],
+        ["transfer-cube", "insertion"],
         2,
         out,
         size=48,
@@ -95,6 +95,26 @@ def test_recording_is_deterministic_per_seed(tmp_path):
         record("metaworld", ["fly-v3"], 1, tmp_path / "c", progress=False)
 
 
+def test_aloha_recording_converts_with_its_preset(aloha_rec, tmp_path):
+    meta = json.loads((aloha_rec / META_SIM).read_text())
+    assert {e["task"] for e in meta["episodes"]} == {"transfer-cube", "insertion"}
+    out = tmp_path / "uni"
+    convert([Source.from_preset("aloha_ee", aloha_rec)], out, workers=1, progress=False)
+    a = fixed_list(read_columns(aloha_rec, ["action"]), "action")
+    s = fixed_list(read_columns(aloha_rec, ["observation.state"]), "observation.state")
+    u = fixed_list(read_columns(out, ["action"]), "action")
+    from scipy.spatial.transform import Rotation
+
+    for o, k in ((0, 0), (8, 7)):  # left, right: absolute targets -> ee-frame steps (scipy)
+        r = Rotation.from_quat(s[:, o + 3 : o + 7], scalar_first=True)
+        assert (
+            np.abs(u[:, k : k + 3] - r.inv().apply(a[:, o : o + 3] - s[:, o : o + 3])).max() <= 1e-9
+        )
+        goal = Rotation.from_quat(a[:, o + 3 : o + 7], scalar_first=True)
+        assert np.abs(u[:, k + 3 : k + 6] - (r.inv() * goal).as_rotvec()).max() <= 1e-9
+        assert np.abs(u[:, k + 6] - (1 - a[:, o + 7])).max() <= 1e-12
+
+
 @pytest.mark.parametrize("suite", ["metaworld", "aloha"])
 def test_replaying_recorded_actions_reproduces_the_recorded_outcomes(
     suite, metaworld_rec, aloha_rec, tmp_path
@@ -132,22 +152,36 @@ def test_expert_through_the_unified_space_keeps_its_success(tmp_path):
     assert n >= 0.9 and u >= 0.95 * n, (native, unified)
 
 
-def test_aloha_expert_through_the_unified_space_behaves_the_same(tmp_path):
+def test_aloha_expert_through_the_unified_space_keeps_its_success(tmp_path):
     import functools
 
+    from abot_core.codec import from_unified, to_unified
+
     spec = Source.from_preset("aloha_ee", ".").spec
-    cfg = ev.EvalConfig("aloha", ("transfer-cube",), 2, seed=2, execute=1)
+    cfg = ev.EvalConfig("aloha", ("transfer-cube", "insertion"), 3, seed=2, execute=1)
     native = ev.evaluate(cfg, ev.Expert, tmp_path / "n", workers=2, progress=False)
     through = functools.partial(ev.unified_wrapper, ev.Expert, spec)
     unified = ev.evaluate(cfg, through, tmp_path / "u", workers=2, progress=False)
-    a = [json.loads(x) for x in (tmp_path / "n" / ev.RESULTS).read_text().splitlines()]
-    b = {
-        (r["task"], r["episode"]): r
-        for r in map(json.loads, (tmp_path / "u" / ev.RESULTS).read_text().splitlines())
-    }
-    for r in a:  # quaternion targets round-trip to 1e-9: the same outcome, episode by episode
-        assert b[r["task"], r["episode"]]["success"] == r["success"]
-    assert native["overall"]["successes"] == unified["overall"]["successes"]
+    n, u = native["overall"]["rate"], unified["overall"]["rate"]
+    assert n >= 0.8 and u >= 0.95 * n, (native, unified)
+    # Contact physics is chaotic, so single outcomes may differ; the actions themselves come
+    # back to 1e-9 along a whole expert rollout.
+    env = get_suite("aloha").make("insertion", 5)
+    state, expert, worst = env.reset(), None, 0.0
+    expert = env.expert()
+    for _ in range(120):
+        a = expert(state)
+        u1, _ = to_unified(a[None], state[None], spec)
+        back = from_unified(u1, state[None], spec)[0]
+        q, qb = a[[3, 4, 5, 6, 11, 12, 13, 14]], back[[3, 4, 5, 6, 11, 12, 13, 14]]
+        sign = np.sign(q[[0, 4]] * qb[[0, 4]]).repeat(4)  # q and -q are one rotation
+        worst = max(
+            worst,
+            np.abs(np.delete(a - back, [3, 4, 5, 6, 11, 12, 13, 14])).max(),
+            np.abs(q - sign * qb).max(),
+        )
+        state, _ = env.step(a)
+    assert worst <= 1e-9
 
 
 class Crashing:

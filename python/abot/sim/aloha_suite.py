@@ -157,7 +157,15 @@ class AlohaEnv:
             return left and not right and lifted
         sockets = [f"socket-{i}" for i in range(1, 5)]
         off_table = ("red_peg", "table") not in c and not any((s, "table") in c for s in sockets)
-        return ("red_peg", "pin") in c and off_table
+        # The peg's leading tip lies inside the socket's tube (in the socket's frame), and the
+        # peg touches the pin that fills the tube's middle.
+        d = self.physics.named.data
+        rs = d.xmat["socket"].reshape(3, 3)
+        px = d.xmat["peg"].reshape(3, 3)[:, 0]
+        tips = [rs.T @ (d.xpos["peg"] + k * 0.06 * px - d.xpos["socket"]) for k in (-1, 1)]
+        tip = min(tips, key=lambda v: float(np.linalg.norm(v)))
+        inside = abs(tip[0]) <= 0.06 and abs(tip[1]) <= 0.018 and abs(tip[2]) <= 0.018
+        return ("red_peg", "pin") in c and off_table and inside
 
     @property
     def physics_for_render(self) -> tuple[Any, Any]:
@@ -279,12 +287,14 @@ class _TransferExpert(_WaypointPolicy):
 
 
 class _InsertionExpert(_WaypointPolicy):
-    """Both arms grasp from above (right: the peg near its +x end; left: the socket near its -x
-    end), lift to face each other at the meeting point; from ``ALIGN`` on the right arm is servoed
-    from the measured peg and socket poses so the peg's axis meets the socket's, then pushes the
-    peg in along -x."""
+    """Both arms turn their wrists towards their object and grasp it from above (right: the
+    peg; left: the socket), then lift to face each other at the meeting point. From ``ALIGN``
+    on, the right arm's target is servoed from the measured poses (rate-limited, with an
+    integral term for the weld's lag) so the peg's leading tip sits on the socket's axis 8 cm
+    outside its mouth; from ``INSERT`` on, once the tip is within 4 mm of the axis, it is pushed
+    4 cm into the tube, where it meets the pin."""
 
-    ALIGN, INSERT, DONE = 230, 270, 340
+    ALIGN, INSERT = 230, 270
 
     def __init__(self, env: AlohaEnv) -> None:
         self.env = env
@@ -296,28 +306,34 @@ class _InsertionExpert(_WaypointPolicy):
         down_l = Rotation.from_euler("y", PITCH, degrees=True) * lr
         self.grip_r, grip_l = np.array(PEG_GRIP), np.array(SOCKET_GRIP)
 
-        def r(point: np.ndarray) -> np.ndarray:
-            return env.mocap_for_pinch(1, point, self.down_r)
+        # Each wrist turns towards its object as seen from its arm's base before grasping.
+        vr = peg - phys.xpos["vx300s_right"]
+        vl = socket - phys.xpos["vx300s_left"]
+        grasp_r = Rotation.from_euler("z", np.arctan2(-vr[1], -vr[0])) * self.down_r
+        grasp_l = Rotation.from_euler("z", np.arctan2(vl[1], vl[0])) * down_l
 
-        def left(point: np.ndarray) -> np.ndarray:
-            return env.mocap_for_pinch(0, point, down_l)
+        def r(point: np.ndarray, rot: Rotation | None = None) -> np.ndarray:
+            return env.mocap_for_pinch(1, point, rot or self.down_r)
+
+        def left(point: np.ndarray, rot: Rotation = down_l) -> np.ndarray:
+            return env.mocap_for_pinch(0, point, rot)
 
         m = self.meet
         lift_r = m + [0.20, 0, 0] + self.grip_r
         lift_l = m + [-0.06, 0, 0] + grip_l
         right = [
             (0, rp, rr, 1.0),
-            (90, r(peg + self.grip_r + [0, 0, 0.08]), self.down_r, 1.0),
-            (130, r(peg + self.grip_r), self.down_r, 1.0),
-            (160, r(peg + self.grip_r), self.down_r, 0.0),
+            (90, r(peg + self.grip_r + [0, 0, 0.08], grasp_r), grasp_r, 1.0),
+            (130, r(peg + self.grip_r, grasp_r), grasp_r, 1.0),
+            (160, r(peg + self.grip_r, grasp_r), grasp_r, 0.0),
             (self.ALIGN, r(lift_r), self.down_r, 0.0),
             (MAX_STEPS, r(lift_r), self.down_r, 0.0),
         ]
         left_plan = [
             (0, lp, lr, 1.0),
-            (90, left(socket + grip_l + [0, 0, 0.08]), down_l, 1.0),
-            (130, left(socket + grip_l), down_l, 1.0),
-            (160, left(socket + grip_l), down_l, 0.0),
+            (90, left(socket + grip_l + [0, 0, 0.08], grasp_l), grasp_l, 1.0),
+            (130, left(socket + grip_l, grasp_l), grasp_l, 1.0),
+            (160, left(socket + grip_l, grasp_l), grasp_l, 0.0),
             (self.ALIGN, left(lift_l), down_l, 0.0),
             (MAX_STEPS, left(lift_l), down_l, 0.0),
         ]
@@ -339,15 +355,19 @@ class _InsertionExpert(_WaypointPolicy):
         )
         # Where the peg's centre should be: on the socket's axis, 14 cm out, then pushed in
         # until its tip is 4 cm inside (the pin starts 2 cm in).
-        # Align 8 cm outside the socket's mouth, then push in once the axes meet.
-        err = np.abs((peg - socket)[1:]).max()
-        if self.start is None and err < 0.006 and t >= self.INSERT:
+        # Servo the peg's tip, not its centre (the peg tilts in the grasp): first onto the
+        # socket's axis 8 cm outside its mouth, then, once there, 4 cm in (the pin starts 2 cm in).
+        px = phys.xmat["peg"].reshape(3, 3)[:, 0]
+        sx = phys.xmat["socket"].reshape(3, 3)[:, 0]
+        tip = peg - 0.06 * px * np.sign(px[0])
+        mouth = socket + 0.06 * sx * np.sign(sx[0])
+        err = np.abs((tip - mouth)[1:]).max()
+        if self.start is None and err < 0.004 and t >= self.INSERT:
             self.start = t
-        f = 0.0 if self.start is None else min(1.0, (t - self.start) / 60)
-        want = socket + [0.20 - f * 0.14, 0, 0]
-        # Keep the grasp as it is; the integral term takes out the weld's steady lag.
-        self.bias = np.clip(self.bias + 0.05 * (want - peg), -0.05, 0.05)
-        pinch = want + (pads - peg) + self.bias
+        f = 0.0 if self.start is None else min(1.0, (t - self.start) / 80)
+        want = mouth + [0.08 - f * 0.12, 0, 0]
+        self.bias = np.clip(self.bias + 0.05 * (want - tip), -0.05, 0.05)
+        pinch = pads + (want - tip) + self.bias
         target = self.env.mocap_for_pinch(1, pinch, self.down_r)
         # Move the target at most 4 mm per step: jumps throw the peg out of the grasp.
         last = self.last if self.last is not None else a[8:11]
