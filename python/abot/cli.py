@@ -97,7 +97,7 @@ def _policy_factory(spec: str, suite: str, through_unified: bool) -> object:
 
 def _sim_eval(args: argparse.Namespace) -> int:
     from abot.sim.evaluate import EvalConfig, evaluate
-    from abot.sim.suites import RECORD, get_suite
+    from abot.sim.suites import EVAL, RECORD, get_suite
 
     suite = get_suite(args.suite)
     cfg = EvalConfig(
@@ -109,7 +109,7 @@ def _sim_eval(args: argparse.Namespace) -> int:
         time_limit=args.time_limit,
         size=args.size,
         videos=args.videos,
-        purpose=RECORD if args.policy.startswith("replay:") else 1,
+        purpose=RECORD if args.policy.startswith("replay:") else EVAL,
     )
     factory = _policy_factory(args.policy, args.suite, args.through_unified)
     evaluate(cfg, factory, args.out, workers=args.workers)  # type: ignore[arg-type]

@@ -24,7 +24,6 @@ import shutil
 import sys
 import threading
 import time
-import warnings
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -41,6 +40,7 @@ from abot.data.lerobot_io import (
     EpisodeReader,
     Episodes,
     fixed_list,
+    quiet_writer,
     read_episodes,
     read_tasks,
 )
@@ -320,7 +320,7 @@ def _claim(partial: Path, fingerprint: dict[str, Any]) -> Any:
         tmp = plan_file.with_suffix(".tmp")
         tmp.write_text(json.dumps(fingerprint, indent=1))
         os.replace(tmp, plan_file)
-    lock = open(partial / "lock", "w")  # noqa: SIM115 - held for the whole conversion
+    lock = open(partial / "lock", "w")  # held for the whole conversion
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -601,13 +601,7 @@ def _write_episodes(
             for cam in cameras:
                 frame[IMAGE_PREFIX + cam] = images[cam][t] if cam in images else blank[cam]
             ds.add_frame(frame)
-        with warnings.catch_warnings():
-            # lerobot's own per-episode stats histogram the boolean mask columns as uint8.
-            warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
-            # datasets encodes lerobot's (1,)-shaped int columns through int(array([x])).
-            warnings.filterwarnings(
-                "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
-            )
+        with quiet_writer():
             ds.save_episode()
         frames += length
     ds.finalize()
@@ -722,10 +716,7 @@ def _write_sharded(
                 pass
     if root.exists():
         shutil.rmtree(root)
-    with warnings.catch_warnings():
-        warnings.filterwarnings(
-            "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
-        )
+    with quiet_writer():
         aggregate_datasets(
             [f"{repo_id}-shard{k}" for k in range(len(dirs))], repo_id, roots=dirs, aggr_root=root
         )

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +23,20 @@ import pyarrow.parquet as pq
 
 # lerobot asks the hub for anything it cannot find locally; nothing here may go online.
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+@contextmanager
+def quiet_writer() -> Iterator[None]:
+    """Silences two harmless warnings that lerobot's writer raises on every episode (and that
+    ``filterwarnings = error`` would turn into failures)."""
+    with warnings.catch_warnings():
+        # lerobot's own per-episode stats histogram boolean columns as uint8.
+        warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
+        # datasets encodes lerobot's (1,)-shaped int columns through int(array([x])).
+        warnings.filterwarnings(
+            "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
+        )
+        yield
 
 
 class DatasetFormatError(ValueError):

@@ -168,15 +168,12 @@ class UniActDataset(Dataset):
             self.state[rows] = normalize(
                 state[rows], group["observation.state"], mode=mode, mask=m, clip=clip
             )
-        self._offsets = np.arange(horizon)
 
     def __len__(self) -> int:
         return len(self.action)
 
     def _chunks(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        steps = idx[:, None] + self._offsets  # (B, H)
-        valid = steps < self.stop[idx, None]
-        steps = np.minimum(steps, self.stop[idx, None] - 1)
+        steps, valid = _window(idx, self.horizon, self.stop)
         actions = np.where(valid[..., None], self.action[steps], self.pad[idx, None])
         mask = valid[..., None] & self.mask[idx, None]
         return actions, mask  # (B, H, 14), (B, H, 14)
@@ -201,6 +198,14 @@ class UniActDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         return _item(self.get_batch([i]))
+
+
+def _window(idx: np.ndarray, horizon: int, stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Frame indices (B, H) of each item's chunk, clamped to its episode's last frame, and
+    which of them lie inside the episode."""
+    steps = idx[:, None] + np.arange(horizon)
+    valid = steps < stop[idx, None]
+    return np.minimum(steps, stop[idx, None] - 1), valid
 
 
 def _check_indices(indices: Sequence[int], n: int) -> np.ndarray:
@@ -248,7 +253,6 @@ class RawDataset(Dataset):
         self.images = {k: _Images(table[k]) for k in images}
         episode = fixed_list(table, "episode_index", np.int64)[:, 0]
         self.start, self.stop = _episode_ends(episode)
-        self._offsets = np.arange(horizon)
 
     def __len__(self) -> int:
         return len(self.start)
@@ -256,9 +260,8 @@ class RawDataset(Dataset):
     def get_batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
         """The items at ``indices`` collated (leading dim B), as numpy arrays."""
         idx = _check_indices(indices, len(self))
-        steps = idx[:, None] + self._offsets
-        pad = steps >= self.stop[idx, None]
-        steps = np.minimum(steps, self.stop[idx, None] - 1)
+        steps, valid = _window(idx, self.horizon, self.stop)
+        pad = ~valid
         out = {k: v[idx] for k, v in self.keys.items()}
         for k, v in self.chunked.items():
             out[k] = v[steps]

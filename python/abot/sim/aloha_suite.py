@@ -167,10 +167,6 @@ class AlohaEnv:
         inside = abs(tip[0]) <= 0.06 and abs(tip[1]) <= 0.018 and abs(tip[2]) <= 0.018
         return ("red_peg", "pin") in c and off_table and inside
 
-    @property
-    def physics_for_render(self) -> tuple[Any, Any]:
-        return self.physics.model.ptr, self.physics.data.ptr
-
     def pinch_offset(self, k: int) -> np.ndarray:
         """The point between arm k's finger pads, in its gripper-link frame."""
         p, side = self.physics, _SIDES[k]

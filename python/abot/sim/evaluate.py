@@ -16,21 +16,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from abot.sim.render import check_rendering
-from abot.sim.suites import EVAL, episode_seed, get_suite
+from abot.sim.suites import EVAL, episode_seed, get_suite, run_parallel
 
 RESULTS = "results.jsonl"
 
@@ -240,26 +236,11 @@ def evaluate(
         for i in range(cfg.episodes)
         if (t, i) not in done
     ]
-    workers = workers or os.cpu_count() or 1
     with results_file.open("a") as f:
-        if workers <= 1 or len(jobs) <= 1:
-            it: Any = map(_job, jobs)
-            pool = None
-        else:
-            pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"))
-            it = pool.map(_job, jobs)
-        try:
-            if progress:
-                from tqdm import tqdm
-
-                it = tqdm(it, total=len(jobs), desc="episodes", unit="ep", file=sys.stderr)
-            for r in it:
-                f.write(json.dumps(r) + "\n")
-                f.flush()
-                done[r["task"], r["episode"]] = r
-        finally:
-            if pool is not None:
-                pool.shutdown()
+        for r in run_parallel(_job, jobs, workers, progress):
+            f.write(json.dumps(r) + "\n")
+            f.flush()
+            done[r["task"], r["episode"]] = r
     summary = summarise([done[t, i] for t in cfg.tasks for i in range(cfg.episodes)])
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     if progress:

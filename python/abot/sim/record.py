@@ -14,18 +14,15 @@ import os
 import shutil
 import sys
 import time
-import warnings
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from abot.sim.render import check_rendering
-from abot.sim.suites import RECORD, episode_seed, get_suite
+from abot.sim.suites import RECORD, episode_seed, get_suite, run_parallel
 
 META_SIM = "meta/abot_sim.json"
 # Steps recorded after the task first succeeds, so a policy also learns to finish calmly.
@@ -141,7 +138,7 @@ def record(
         for i in range(episodes)
     ]
     t0 = time.perf_counter()
-    results = list(_run_all(jobs, workers, progress))
+    results = list(run_parallel(_rollout, jobs, workers, progress))
     seconds = time.perf_counter() - t0
     kept = [e for e in results if (keep_failures and len(e.actions)) or e.solved]
     if not kept:
@@ -189,30 +186,11 @@ def record(
     return summary
 
 
-def _run_all(jobs: list[tuple[Any, ...]], workers: int | None, progress: bool) -> Any:
-    workers = workers or os.cpu_count() or 1
-    it: Any
-    if workers <= 1 or len(jobs) == 1:
-        it = map(_rollout, jobs)
-        pool = None
-    else:
-        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"))
-        it = pool.map(_rollout, jobs)
-    try:
-        if progress:
-            from tqdm import tqdm
-
-            it = tqdm(it, total=len(jobs), desc="episodes", unit="ep", file=sys.stderr)
-        yield from it
-    finally:
-        if pool is not None:
-            pool.shutdown()
-
-
 def _write(root: Path, suite: Any, episodes: list[Episode], cameras: list[str], size: int) -> None:
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from abot.data.lerobot_io import quiet_writer
     from abot.sim import aloha_suite, metaworld_suite
 
     instructions = {**metaworld_suite.INSTRUCTIONS, **aloha_suite.INSTRUCTIONS}
@@ -248,10 +226,6 @@ def _write(root: Path, suite: Any, episodes: list[Episode], cameras: list[str], 
             for c in cameras:
                 frame[f"observation.images.{c}"] = e.images[c][t]
             ds.add_frame(frame)
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", "Converting input from bool", RuntimeWarning)
-            warnings.filterwarnings(
-                "ignore", "Conversion of an array with ndim > 0", DeprecationWarning
-            )
+        with quiet_writer():
             ds.save_episode()
     ds.finalize()

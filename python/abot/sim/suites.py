@@ -9,8 +9,12 @@ recording and evaluation seeds never meet.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import os
+import sys
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -83,3 +87,27 @@ def episode_seed(seed: int, purpose: int, task: str, episode: int) -> int:
     task_key = int.from_bytes(task.encode()[:16].ljust(16, b"\0"), "little")
     ss = np.random.SeedSequence([seed, purpose, task_key, episode])
     return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def run_parallel(
+    fn: Callable[[Any], Any], jobs: list[Any], workers: int | None, progress: bool
+) -> Iterator[Any]:
+    """``fn`` over ``jobs`` in spawned processes (in order), or here for one worker or job;
+    a progress bar of episodes when asked."""
+    workers = workers or os.cpu_count() or 1
+    pool = None
+    it: Any
+    if workers <= 1 or len(jobs) <= 1:
+        it = map(fn, jobs)
+    else:
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"))
+        it = pool.map(fn, jobs)
+    try:
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(jobs), desc="episodes", unit="ep", file=sys.stderr)
+        yield from it
+    finally:
+        if pool is not None:
+            pool.shutdown()
