@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from abot.demo import pinocchio_poses
+from abot.fk_demo import pinocchio_poses
 from abot.robots import ARMS, arm_urdf, robots_dir
 from abot_core.kinematics import Chain
 

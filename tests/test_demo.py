@@ -1,4 +1,4 @@
-"""The `abot demo` command: it runs, agrees with Pinocchio, and fails cleanly."""
+"""The `abot fk-demo` command: it runs, agrees with Pinocchio, and fails cleanly."""
 
 import pytest
 
@@ -7,11 +7,11 @@ from abot.cli import main
 
 @pytest.mark.parametrize("arm", ["panda", "kinova"])
 def test_demo_agrees_with_pinocchio(arm, capsys):
-    assert main(["demo", "--arm", arm, "--steps", "300"]) == 0
+    assert main(["fk-demo", "--arm", arm, "--steps", "300"]) == 0
     out = capsys.readouterr().out
     assert "abot_core and Pinocchio agree" in out
 
 
 def test_unknown_arm_is_a_clean_error(capsys):
-    assert main(["demo", "--arm", "atlas"]) == 2
+    assert main(["fk-demo", "--arm", "atlas"]) == 2
     assert "no arm 'atlas'" in capsys.readouterr().err

@@ -83,8 +83,7 @@ def _policy_factory(spec: str, suite: str, through_unified: bool) -> object:
         base = functools.partial(ev.Replay.from_dataset, spec.removeprefix("replay:"))
     else:
         raise ValueError(
-            f"--policy {spec!r}: this build evaluates 'expert' and 'replay:DATASET'; trained "
-            "checkpoints need the AML policy package (abot.policy), which is not here yet"
+            f"--policy {spec!r}: expected expert, replay:DATASET or a checkpoint folder"
         )
     if not through_unified:
         return base
@@ -98,6 +97,16 @@ def _policy_factory(spec: str, suite: str, through_unified: bool) -> object:
 def _sim_eval(args: argparse.Namespace) -> int:
     from abot.sim.evaluate import EvalConfig, evaluate
     from abot.sim.suites import EVAL, RECORD, get_suite
+
+    if args.policy not in ("expert",) and not args.policy.startswith("replay:"):
+        from abot.policy.evaluate import closed_loop
+
+        closed_loop(
+            args.policy, args.suite, tuple(args.tasks or ()) or None, args.episodes, args.out,
+            steps=args.steps, execute=args.execute, seed=args.seed, videos=args.videos,
+            workers=args.workers, time_limit=args.time_limit,
+        )  # fmt: skip
+        return 0
 
     suite = get_suite(args.suite)
     cfg = EvalConfig(
@@ -116,18 +125,83 @@ def _sim_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import replace
+
+    from abot.policy.train import RECIPES, TrainConfig, override, train
+
+    if args.config in RECIPES:
+        cfg = RECIPES[args.config]
+    elif Path(args.config).is_file():
+        cfg = override(TrainConfig(), [f"{k}={_flat(v)}" for k, v in json.loads(
+            Path(args.config).read_text()).items()])  # fmt: skip
+    else:
+        raise ValueError(f"--config {args.config!r}: not a recipe {sorted(RECIPES)} or a file")
+    cfg = override(cfg, args.set)
+    cfg = replace(cfg, **{k: v for k, v in (("data", args.data), ("out", args.out)) if v})
+    print(train(cfg))
+    return 0
+
+
+def _flat(v: object) -> str:
+    return ",".join(map(str, v)) if isinstance(v, list) else str(v)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from abot.policy.evaluate import closed_loop, mae_table, validation_mae
+
+    print("validation MAE (unified units):")
+    print(mae_table(validation_mae(args.checkpoint, steps=args.steps)))
+    if args.suite:
+        closed_loop(
+            args.checkpoint, args.suite, tuple(args.tasks or ()) or None, args.episodes,
+            args.out, steps=args.steps, execute=args.execute, seed=args.seed,
+            videos=args.videos, workers=args.workers,
+        )  # fmt: skip
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``abot``; returns the exit status."""
     parser = argparse.ArgumentParser(prog="abot", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser(
-        "demo",
+        "demo", help="record, convert, train the small AML policy and evaluate it closed-loop"
+    )
+    demo.add_argument("--out", default="runs/demo")
+    demo.add_argument("--episodes", type=int, default=20, help="recorded per task")
+    demo.add_argument("--eval-episodes", type=int, default=10, help="evaluated per task")
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                      help="override a training setting (abot.policy.train.TrainConfig)")
+    fk = sub.add_parser(
+        "fk-demo",
         help="convert a real arm's joint trajectory to end-effector deltas, checked against "
         "Pinocchio",
     )
-    demo.add_argument("--arm", default="panda", help="panda, ur5, so101 or kinova")
-    demo.add_argument("--steps", type=int, default=2000, help="trajectory length")
-    demo.add_argument("--seed", type=int, default=0)
+    fk.add_argument("--arm", default="panda", help="panda, ur5, so101 or kinova")
+    fk.add_argument("--steps", type=int, default=2000, help="trajectory length")
+    fk.add_argument("--seed", type=int, default=0)
+    tr = sub.add_parser("train", help="train the AML policy on a UniACT dataset")
+    tr.add_argument("--config", default="default",
+                    help="a recipe (default, pretrain, sft, demo) or a JSON file of settings")
+    tr.add_argument("--data", help="the UniACT dataset folder")
+    tr.add_argument("--out", help="run folder (resumed if it holds a checkpoint)")
+    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a setting of abot.policy.train.TrainConfig")
+    evp = sub.add_parser("eval", help="validation MAE and closed-loop success of a checkpoint")
+    evp.add_argument("checkpoint", help="a checkpoint folder or a training run folder")
+    evp.add_argument("--suite", choices=["metaworld", "aloha"], help="also run closed loop")
+    evp.add_argument("--tasks", nargs="*")
+    evp.add_argument("--episodes", type=int, default=10)
+    evp.add_argument("--steps", type=int, default=None, help="Euler steps (default: trained)")
+    evp.add_argument("--execute", type=int, default=8)
+    evp.add_argument("--seed", type=int, default=0)
+    evp.add_argument("--videos", type=int, default=0)
+    evp.add_argument("--workers", type=int, default=None)
+    evp.add_argument("--out", default="runs/eval")
     conv = sub.add_parser(
         "convert", help="LeRobot v3.0 sources -> one cleaned UniACT dataset (LeRobot v3.0)"
     )
@@ -164,7 +238,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rec.add_argument("--keep-failures", action="store_true", help="also write failed episodes")
     rec.add_argument("--workers", type=int, default=None)
     ev = simsub.add_parser("eval", help="closed-loop success rates of a policy")
-    ev.add_argument("--policy", required=True, help="expert or replay:DATASET")
+    ev.add_argument("--policy", required=True, help="expert, replay:DATASET or a checkpoint")
+    ev.add_argument("--steps", type=int, default=None, help="Euler steps of a checkpoint")
     ev.add_argument("--suite", required=True, choices=["metaworld", "aloha"])
     ev.add_argument("--tasks", nargs="*")
     ev.add_argument("--episodes", type=int, default=10, help="per task")
@@ -185,7 +260,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "demo":
             from abot.demo import run
 
-            return run(arm=args.arm, steps=args.steps, seed=args.seed)
+            return run(args.out, args.episodes, args.eval_episodes, args.seed, args.workers,
+                       args.set)  # fmt: skip
+        if args.command == "fk-demo":
+            from abot.fk_demo import run as fk_run
+
+            return fk_run(arm=args.arm, steps=args.steps, seed=args.seed)
+        if args.command == "train":
+            return _train(args)
+        if args.command == "eval":
+            return _eval(args)
         if args.command == "convert":
             return _convert(args)
         if args.command == "sampling-report":

@@ -151,6 +151,8 @@ class UniActDataset(Dataset):
         self.action = np.zeros(action.shape, dtype=np.float32)
         self.state = np.zeros(state.shape, dtype=np.float32)
         self.pad = np.zeros(action.shape, dtype=np.float32)
+        self.mode, self.level = mode, level
+        self.groups: dict[int, dict[str, Any]] = {}  # dataset id -> the statistics it uses
         for d in np.unique(self.dataset):
             rows = self.dataset == d
             name = ds_names[int(d)]
@@ -163,6 +165,7 @@ class UniActDataset(Dataset):
             else:
                 raise ValueError(f"level must be dataset, embodiment or overall, got {level!r}")
             m = self.mask[rows][0]
+            self.groups[int(d)] = group
             for src, dst in ((action, self.action), (pad, self.pad)):
                 dst[rows] = normalize(src[rows], group["action"], mode=mode, mask=m, clip=clip)
             self.state[rows] = normalize(
@@ -171,6 +174,21 @@ class UniActDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.action)
+
+    def unnormalize_actions(self, x: np.ndarray, dataset_ids: np.ndarray) -> np.ndarray:
+        """Normalised unified chunks (B, H, 14) back to unified units (m, rad, gripper 0–1),
+        each with its dataset's statistics; padded dims stay 0."""
+        from abot_core.codec import unnormalize
+
+        out = np.zeros(x.shape, dtype=np.float64)
+        for d in np.unique(dataset_ids):
+            rows = dataset_ids == d
+            m = self.mask[self.dataset == d][0]
+            out[rows] = unnormalize(
+                np.asarray(x[rows], dtype=np.float64), self.groups[int(d)]["action"],
+                mode=self.mode, mask=m,
+            )  # fmt: skip
+        return out
 
     def _chunks(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         steps, valid = _window(idx, self.horizon, self.stop)

@@ -82,8 +82,12 @@ def load_stats(root: str | Path) -> dict[str, Any]:
     Raises:
         FileNotFoundError: the file is missing (not a UniACT dataset).
     """
-    path = Path(root) / "meta" / "abot_stats.json"
-    d = json.loads(path.read_text())
+    return load_stats_file(Path(root) / "meta" / "abot_stats.json")
+
+
+def load_stats_file(path: str | Path) -> dict[str, Any]:
+    """:func:`load_stats` of the file itself (a checkpoint keeps a copy)."""
+    d = json.loads(Path(path).read_text())
     q = tuple(d["quantiles"])
 
     def unpack(e: dict[str, Any]) -> dict[str, Any]:

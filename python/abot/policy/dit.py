@@ -46,10 +46,11 @@ class DiTConfig:
             )
 
 
-# Named sizes: "tiny" for tests, "small" for the CPU demo, "base" the report's ≈ 0.16 B expert.
+# Named sizes: "tiny" for tests, "small" for the CPU demo (sized to train in minutes on 2 cores:
+# width 256 / depth 6 took 1.6 s per batch of 64 here), "base" the report's ≈ 0.16 B expert.
 CONFIGS: dict[str, DiTConfig] = {
     "tiny": DiTConfig(width=64, depth=2, heads=4, cond_dim=64, future_tokens=2),
-    "small": DiTConfig(width=256, depth=6, heads=4, cond_dim=256),
+    "small": DiTConfig(width=128, depth=4, heads=4, cond_dim=128, future_tokens=4),
     "base": DiTConfig(width=768, depth=16, heads=12, cond_dim=768, future_tokens=32),
 }
 

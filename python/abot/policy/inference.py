@@ -1,0 +1,172 @@
+"""A trained checkpoint as a deployable policy: native observation in, native actions out.
+
+:meth:`TrainedPolicy.predict` builds the unified state exactly as training saw it (end-effector
+pose through the source's action spec, the rotation vector continued from the previous frame
+as the conversion does within an episode), normalises it with the dataset's statistics, samples
+a normalised unified chunk, unnormalises it and maps it back with ``from_unified``.
+
+A unified action is a step from the state it is taken in; :meth:`act` (the simulation
+harness's interface) therefore converts each row of the chunk with the live state when it is
+executed, re-planning every ``execute`` steps. :meth:`predict` converts the whole chunk at the
+current state, which is exact for its first row and for delta sources whose orientation does not
+change within the chunk.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from abot.data.stats import load_stats_file
+from abot.policy.model import AMLPolicy, PolicyConfig
+from abot_core import codec
+from abot_core.rotation import rotvec_continuous
+
+
+class TrainedPolicy:
+    """Args:
+    checkpoint: a checkpoint folder (or a training ``out`` folder: its newest checkpoint).
+    dataset: which of the training mix's datasets (name) the robot is — its action spec,
+        statistics and cameras; default the only / first one.
+    steps: Euler steps (default: the checkpoint's).
+    execute: actions run per chunk by :meth:`act` before re-planning.
+    camera_map: dataset camera name → key of ``observation["images"]`` (default: the source
+        columns' camera names, e.g. ``corner`` for ``observation.images.corner``).
+    seed: seed of the sampling noise (per :meth:`reset` it restarts from here).
+    ema: use the EMA weights when the checkpoint has them.
+    """
+
+    def __init__(
+        self,
+        checkpoint: str | Path,
+        dataset: str | None = None,
+        steps: int | None = None,
+        execute: int = 8,
+        camera_map: dict[str, str] | None = None,
+        seed: int = 0,
+        ema: bool = True,
+        device: str = "cpu",
+    ) -> None:
+        from abot.policy.train import _load_weights, latest_checkpoint
+
+        path = latest_checkpoint(checkpoint)
+        if path is None:
+            raise FileNotFoundError(f"{checkpoint}: no checkpoint (state.json) there")
+        self.path = path
+        state = json.loads((path / "state.json").read_text())
+        self.cfg = PolicyConfig.from_dict(state["policy"])
+        self.mode, self.level = state["mode"], state["level"]
+        meta = json.loads((path / "abot_sources.json").read_text())
+        names = [d["name"] for d in meta["datasets"]]
+        name = dataset or names[0]
+        if name not in names:
+            raise ValueError(f"dataset {name!r} not in the checkpoint's mix {names}")
+        entry = meta["datasets"][names.index(name)]
+        self.spec = codec.ActionSpec.from_dict(entry["spec"])
+        stats = load_stats_file(path / "abot_stats.json")
+        group = {
+            "dataset": stats["datasets"][name],
+            "embodiment": stats["embodiments"].get(entry.get("embodiment", ""), {}),
+            "overall": stats["overall"],
+        }[self.level]
+        self.action_stats, self.state_stats = group["action"], group["observation.state"]
+        self.mask = np.asarray(self.spec.mask, dtype=bool)
+        if camera_map is None:
+            inverse = {v: k.removeprefix("observation.images.") for k, v in entry["cameras"].items()}
+            camera_map = {c: inverse.get(c, c) for c in self.cfg.cameras}
+        self.camera_map = camera_map
+        self.model = AMLPolicy(self.cfg)
+        _load_weights(self.model, path, ema=ema)
+        self.model.eval().to(device)
+        self.device = device
+        self.steps = steps or self.cfg.steps
+        self.execute, self.seed = execute, seed
+        self.reset("", "", seed)
+
+    @property
+    def sim_cameras(self) -> tuple[str, ...]:
+        """The observation image keys the policy reads."""
+        return tuple(self.camera_map[c] for c in self.cfg.cameras)
+
+    def reset(self, task: str, instruction: str, seed: int) -> None:
+        """Starts an episode: forgets the previous frame and the current chunk."""
+        self._prev_rotvec: np.ndarray | None = None
+        self._chunk: np.ndarray | None = None
+        self._used = 0
+        self._gen = torch.Generator().manual_seed(self.seed * 1_000_003 + seed)
+
+    def _unified_state(self, state: np.ndarray) -> np.ndarray:
+        u = np.asarray(codec.unified_state(state[None], self.spec), dtype=np.float64)[0]
+        rot = u[[3, 4, 5, 10, 11, 12]].reshape(2, 3)
+        if self._prev_rotvec is not None:
+            rot = rotvec_continuous(np.stack([self._prev_rotvec, rot], axis=1))[:, 1]
+        self._prev_rotvec = rot
+        u[[3, 4, 5]], u[[10, 11, 12]] = rot[0], rot[1]
+        return u
+
+    def _batch(self, observation: dict[str, Any]) -> dict[str, Any]:
+        state = np.asarray(observation["state"], dtype=np.float64)
+        if state.shape != (self.spec.state_dim,):
+            raise ValueError(
+                f"observation['state']: shape {state.shape}, the spec expects ({self.spec.state_dim},)"
+            )
+        u = self._unified_state(state)
+        s = codec.normalize(u[None], self.state_stats, mode=self.mode, mask=self.mask)
+        batch: dict[str, Any] = {
+            "observation.state": torch.from_numpy(np.asarray(s, dtype=np.float32)),
+            "instruction": [str(observation.get("instruction", ""))],
+            "camera_mask": torch.ones(1, len(self.cfg.cameras), dtype=torch.bool),
+        }
+        images = observation.get("images", {})
+        for cam in self.cfg.cameras:
+            key = self.camera_map[cam]
+            if key not in images:
+                raise ValueError(f"observation['images'] has no {key!r} (camera {cam!r})")
+            img = torch.from_numpy(np.ascontiguousarray(images[key])).permute(2, 0, 1)[None]
+            size = self.cfg.image_size
+            if size and img.shape[-2:] != (size, size):
+                img = torch.nn.functional.interpolate(
+                    img.float(), size=(size, size), mode="bilinear", antialias=True
+                ).round().clamp(0, 255).to(torch.uint8)
+            batch["observation.images." + cam] = img
+        return batch
+
+    def predict_unified(self, observation: dict[str, Any]) -> np.ndarray:
+        """The unified chunk (H, 14) in unified units for this observation."""
+        batch = self._batch(observation)
+        with torch.no_grad():
+            pred = self.model.sample(batch, steps=self.steps, generator=self._gen)
+        y = pred[0].float().cpu().numpy().astype(np.float64)
+        u = np.asarray(
+            codec.unnormalize(y, self.action_stats, mode=self.mode, mask=self.mask), np.float64
+        )
+        u[:, ~self.mask] = 0.0
+        return u
+
+    def predict(self, observation: dict[str, Any]) -> np.ndarray:
+        """Native actions (H, action_dim) for this observation, converted at its state."""
+        u = self.predict_unified(observation)
+        states = np.repeat(np.asarray(observation["state"], np.float64)[None], len(u), axis=0)
+        return np.asarray(codec.from_unified(u, states, self.spec))
+
+    def act(self, observation: dict[str, Any]) -> np.ndarray:
+        """One native action (1, action_dim): the next row of the current chunk converted at
+        the live state, re-planning every ``execute`` steps."""
+        if self._chunk is None or self._used >= min(self.execute, len(self._chunk)):
+            self._chunk, self._used = self.predict_unified(observation), 0
+        else:  # keep the rotation vector's continuity frame by frame
+            self._unified_state(np.asarray(observation["state"], np.float64))
+        row = self._chunk[self._used : self._used + 1]
+        self._used += 1
+        state = np.asarray(observation["state"], np.float64)[None]
+        return np.asarray(codec.from_unified(row, state, self.spec))
+
+
+def policy_factory(checkpoint: str, **kwargs: Any) -> TrainedPolicy:
+    """A picklable factory for the evaluation workers."""
+    torch.set_num_threads(1)
+    return TrainedPolicy(checkpoint, **kwargs)

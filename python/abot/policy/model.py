@@ -1,0 +1,152 @@
+"""The AML policy: condition tokens → DiT action expert inside a flow head, and optionally the
+FAST token head on the same tokens (stage-1 pre-training)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import torch
+from torch import nn
+
+from abot.policy.dit import CONFIGS, ActionExpert
+from abot.policy.features import EmbeddedFeatures, FeatureProvider
+from abot.policy.flow import PREDICTIONS, SCHEDULES, FlowHead
+
+HEADS = ("flow", "fast", "both")
+ACTION, MASK, STATE = "action", "action_mask", "observation.state"
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Everything that fixes the network's shape and its training objective."""
+
+    size: str = "small"
+    horizon: int = 16
+    prediction: str = "aml"
+    schedule: str = "beta"
+    k_draws: int = 4
+    t_eps: float = 0.05
+    steps: int = 4  # Euler steps at inference
+    head: str = "flow"  # "flow", "fast" or "both"
+    features: str = "embedded"  # or "vlm:<local folder>"
+    vlm_layer: str = "last"  # VLM features: "last", "intermediate" or "all"
+    action_queries: int = 0  # VLM features: learned queries appended to the prompt
+    cameras: tuple[str, ...] = ()
+    vocabulary: tuple[str, ...] = ()
+    state_token: bool = False
+    image_size: int = 0  # (square) training images; others are resized at inference
+    shift: int = 4  # random-shift augmentation (pixels)
+    dropout: float = 0.0
+    fast_vocab: int = 0  # FAST tokenizer vocabulary (set by the trainer)
+    fast_len: int = 0  # longest FAST sequence the token head decodes
+
+    def __post_init__(self) -> None:
+        if self.size not in CONFIGS:
+            raise ValueError(f"size must be one of {sorted(CONFIGS)}, got {self.size!r}")
+        if self.prediction not in PREDICTIONS or self.schedule not in SCHEDULES:
+            raise ValueError(
+                f"prediction must be one of {PREDICTIONS} and schedule one of {SCHEDULES}, got "
+                f"{self.prediction!r}, {self.schedule!r}"
+            )
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        if self.horizon < 1 or self.steps < 1:
+            raise ValueError(f"horizon and steps must be >= 1, got {self.horizon}, {self.steps}")
+        if not (self.features == "embedded" or self.features.startswith("vlm:")):
+            raise ValueError(f"features must be 'embedded' or 'vlm:FOLDER', got {self.features!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> PolicyConfig:
+        d = dict(d)
+        for k in ("cameras", "vocabulary"):
+            d[k] = tuple(d.get(k, ()))
+        return PolicyConfig(**d)
+
+
+def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
+    if cfg.features == "embedded":
+        return EmbeddedFeatures(
+            cfg.cameras, cfg.vocabulary, dim=dim, state_token=cfg.state_token, shift=cfg.shift
+        )
+    from abot.policy.vlm import VLMFeatures
+
+    return VLMFeatures.from_pretrained(
+        cfg.features.removeprefix("vlm:"), cameras=cfg.cameras, layer=cfg.vlm_layer,
+        action_queries=cfg.action_queries,
+    )  # fmt: skip
+
+
+class AMLPolicy(nn.Module):
+    """Features + action expert (+ FAST head); works on normalised unified batches."""
+
+    def __init__(self, cfg: PolicyConfig, features: FeatureProvider | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        base = CONFIGS[cfg.size]
+        self.features = features if features is not None else build_features(cfg, base.cond_dim)
+        dit = replace(base, horizon=cfg.horizon, cond_dim=self.features.dim, dropout=cfg.dropout)
+        self.flow = (
+            FlowHead(ActionExpert(dit), cfg.prediction, cfg.schedule, cfg.k_draws, cfg.t_eps)
+            if cfg.head in ("flow", "both")
+            else None
+        )
+        self.fast = None
+        if cfg.head in ("fast", "both"):
+            from abot.policy.fast_head import FastHead
+
+            if cfg.fast_vocab < 1 or cfg.fast_len < 1:
+                raise ValueError("head 'fast' needs fast_vocab and fast_len (set by the trainer)")
+            self.fast = FastHead(self.features.dim, cfg.fast_vocab, cfg.fast_len, base.width // 2)
+
+    def forward(
+        self,
+        batch: dict[str, Any],
+        generator: torch.Generator | None = None,
+        fast_tokens: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Training losses of a batch: ``flow`` and/or ``fast`` (cross-entropy over
+        ``fast_tokens`` (B, L) padded with -1), and their sum ``loss``."""
+        cond, cond_mask = self.features(batch)
+        out: dict[str, torch.Tensor] = {}
+        if self.flow is not None:
+            state = batch[STATE].to(cond.device).float()
+            out["flow"] = self.flow.loss(
+                batch[ACTION].to(cond.device).float(), batch[MASK].to(cond.device),
+                state, cond, cond_mask, generator=generator,
+            )  # fmt: skip
+        if self.fast is not None:
+            if fast_tokens is None:
+                raise ValueError("head 'fast' needs the batch's FAST tokens")
+            out["fast"] = self.fast.loss(fast_tokens.to(cond.device), cond, cond_mask)
+        out["loss"] = sum(out.values())  # type: ignore[assignment]
+        return out
+
+    @torch.no_grad()
+    def sample(
+        self,
+        batch: dict[str, Any],
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Normalised unified chunks (B, H, 14) from the flow head."""
+        if self.flow is None:
+            raise ValueError("this policy has no flow head (head='fast'); use sample_tokens")
+        cond, cond_mask = self.features(batch)
+        state = batch[STATE].to(cond.device).float()
+        b = len(state)
+        noise = torch.randn((b, self.cfg.horizon, 14), generator=generator).to(cond.device)
+        return self.flow.sample(
+            noise.shape, state, cond, cond_mask, steps=steps or self.cfg.steps, noise=noise
+        )
+
+    @torch.no_grad()
+    def sample_tokens(self, batch: dict[str, Any]) -> list[list[int]]:
+        """Greedy FAST token sequences from the token head."""
+        if self.fast is None:
+            raise ValueError("this policy has no FAST head (head='flow')")
+        cond, cond_mask = self.features(batch)
+        return self.fast.generate(cond, cond_mask)

@@ -1,0 +1,488 @@
+"""``abot train``: the AML policy (and/or the FAST head) on a UniACT dataset.
+
+One :class:`TrainConfig` holds every setting; named recipes (:data:`RECIPES`) give the report's
+two stages — ``pretrain`` (flow + FAST heads) and ``sft`` (from a checkpoint, lower learning
+rate, dropout, action-noise perturbation) — and ``demo``. AdamW with linear warm-up and cosine
+decay, gradient clipping, optional EMA of the weights, bf16 autocast on GPU.
+
+Runs under torchrun as DDP (gloo on CPU, nccl on GPU); each rank draws its own positions of
+the one sample stream (:class:`abot.data.sampling.FrameSampler`). A checkpoint
+(``out/checkpoints/step_XXXXXXX/``) holds the weights (safetensors), the EMA, the optimiser,
+the schedule, the sampler's position and every RNG state, so a resumed run continues the same
+sample stream and ends with the same weights as one that never stopped. Metrics go to
+``out/metrics.jsonl``; validation reports the MAE in unified units (m, rad, gripper 0–1) per
+dataset and embodiment on held-out episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from abot.policy.model import AMLPolicy, PolicyConfig
+
+CHECKPOINTS = "checkpoints"
+METRICS = "metrics.jsonl"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run (every field can be overridden as ``--set key=value``)."""
+
+    data: str = ""
+    out: str = "runs/train"
+    seed: int = 0
+    # policy
+    size: str = "small"
+    horizon: int = 16
+    prediction: str = "aml"
+    schedule: str = "beta"
+    k_draws: int = 4
+    steps: int = 4  # Euler steps for validation and inference
+    head: str = "flow"
+    features: str = "embedded"
+    cameras: tuple[str, ...] | None = None  # default: all of the dataset's
+    state_token: bool = False
+    shift: int = 4
+    dropout: float = 0.0
+    fast_scale: float = 10.0
+    fast_vocab: int = 1024
+    # data
+    sampling: str = "multilevel"
+    inner: str = "task"
+    norm: str = "min_max"
+    val_split: str = "per_task:1"  # SplitRule kind:n for every dataset
+    batch_size: int = 64
+    workers: int = 0
+    # optimisation
+    max_steps: int = 2000
+    lr: float = 3e-4
+    min_lr: float = 3e-5
+    warmup: int = 100
+    weight_decay: float = 0.01
+    clip: float = 1.0
+    ema: float = 0.0  # decay; 0 off
+    action_noise: float = 0.0  # std of noise added to the normalised target chunk (SFT)
+    init: str = ""  # checkpoint whose weights start the run (stage 2)
+    # bookkeeping
+    log_every: int = 20
+    val_every: int = 500
+    val_frames: int = 256
+    ckpt_every: int = 500
+    keep: int = 2
+    device: str = "auto"
+    progress: bool = True
+
+    def policy_config(
+        self, cameras: tuple[str, ...], vocabulary: tuple[str, ...], image_size: int
+    ) -> PolicyConfig:
+        return PolicyConfig(
+            image_size=image_size,
+            size=self.size, horizon=self.horizon, prediction=self.prediction,
+            schedule=self.schedule, k_draws=self.k_draws, steps=self.steps, head=self.head,
+            features=self.features, cameras=cameras, vocabulary=vocabulary,
+            state_token=self.state_token, shift=self.shift, dropout=self.dropout,
+        )  # fmt: skip
+
+
+RECIPES: dict[str, TrainConfig] = {
+    "default": TrainConfig(),
+    "pretrain": TrainConfig(head="both", lr=3e-4, max_steps=20_000, ema=0.999),
+    "sft": TrainConfig(lr=5e-5, min_lr=5e-6, warmup=50, dropout=0.1, action_noise=0.02,
+                       max_steps=5_000, ema=0.999),  # fmt: skip
+    # make demo: the small policy from one camera, proprioception and the instruction.
+    "demo": TrainConfig(size="small", batch_size=64, max_steps=3000, lr=5e-4, min_lr=2e-5,
+                        warmup=200, ema=0.995, val_every=1000, ckpt_every=500,
+                        workers=1),  # fmt: skip
+}
+
+
+def override(cfg: TrainConfig, pairs: list[str]) -> TrainConfig:
+    """``cfg`` with ``key=value`` pairs applied, each value parsed as its field's type."""
+    kinds = {f.name: f for f in fields(TrainConfig)}
+    values: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or key not in kinds:
+            raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {sorted(kinds)}")
+        default = getattr(TrainConfig(), key)
+        kind = str(kinds[key].type)
+        try:
+            if "tuple" in kind:
+                values[key] = tuple(x for x in raw.split(",") if x)
+            elif isinstance(default, bool):
+                if raw.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                values[key] = raw.lower() in ("true", "1")
+            elif isinstance(default, int):
+                values[key] = int(raw)
+            elif isinstance(default, float):
+                values[key] = float(raw)
+            else:
+                values[key] = raw
+        except ValueError:
+            raise ValueError(f"--set {pair!r}: {raw!r} is not a valid {kind}") from None
+    return replace(cfg, **values)
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up to ``lr``, then cosine decay to ``min_lr`` at ``max_steps``."""
+    if step < cfg.warmup:
+        return cfg.lr * (step + 1) / cfg.warmup
+    progress = min(1.0, (step - cfg.warmup) / max(1, cfg.max_steps - cfg.warmup))
+    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * progress))
+
+
+def _dist() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not torch.distributed.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+    return (torch.distributed.get_rank(), world) if world > 1 else (0, 1)
+
+
+def _device(cfg: TrainConfig, rank: int) -> torch.device:
+    if cfg.device != "auto":
+        return torch.device(cfg.device)
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
+    return torch.device("cpu")
+
+
+def _split_rule(text: str) -> Any:
+    from abot.data.split import SplitRule
+
+    kind, _, n = text.partition(":")
+    try:
+        return SplitRule(kind, int(n or 1))
+    except ValueError as e:
+        raise ValueError(f"val_split {text!r}: expected KIND:N ({e})") from None
+
+
+class Data:
+    """The dataset, its train/validation split and the training sampler of one rank."""
+
+    def __init__(self, cfg: TrainConfig, rank: int, world: int) -> None:
+        from abot.data.loader import UniActDataset
+        from abot.data.sampling import FrameIndex, FrameSampler, frame_probabilities
+        from abot.data.split import validation_episodes
+
+        if not cfg.data:
+            raise ValueError("TrainConfig.data: give the UniACT dataset folder (--data)")
+        self.ds = UniActDataset(
+            cfg.data, horizon=cfg.horizon, mode=cfg.norm,  # type: ignore[arg-type]
+            cameras=None if cfg.cameras is None else list(cfg.cameras),
+        )  # fmt: skip
+        index = FrameIndex.from_dataset(self.ds)
+        rule = _split_rule(cfg.val_split)
+        self.val_episodes = validation_episodes(
+            index, {n: rule for n in index.dataset_names}, seed=cfg.seed
+        )
+        val = index.restrict(self.val_episodes)
+        p = frame_probabilities(index, cfg.sampling, keep=~val, inner=cfg.inner)
+        self.sampler = FrameSampler(p, seed=cfg.seed, rank=rank, world_size=world)
+        frames = np.flatnonzero(val)
+        take = np.linspace(0, len(frames) - 1, min(cfg.val_frames, len(frames))).astype(int)
+        self.val_frames = frames[take] if len(frames) else frames
+        self.cameras = tuple(self.ds.cameras)
+        first = self.ds.get_batch([0])
+        self.image_size = max(
+            (first["observation.images." + c].shape[-1] for c in self.cameras), default=0
+        )
+        self.vocabulary = tuple(sorted({w for t in self.ds.tasks.values() for w in _words(t)}))
+
+
+def _words(text: str) -> list[str]:
+    from abot.policy.features import words
+
+    return words(text)
+
+
+def _fast_tokenizer(cfg: TrainConfig, data: Data, out: Path) -> tuple[Any, int]:
+    """The FAST tokenizer of this run, fitted once on up to 5,000 training chunks (rank 0), and
+    the longest token sequence among them."""
+    from abot_core.fast import FastTokenizer
+
+    path = out / "fast_tokenizer"
+    if not (path / "tokenizer.json").is_file() and _rank() == 0:
+        rng = np.random.default_rng(cfg.seed)
+        keep = np.setdiff1d(np.arange(len(data.ds)), data.val_frames)
+        idx = rng.choice(keep, size=min(5000, len(keep)), replace=False)
+        chunks = data.ds.get_batch(np.sort(idx))["action"].astype(np.float64)
+        tok = FastTokenizer.fit(chunks, scale=cfg.fast_scale, vocab_size=cfg.fast_vocab)
+        tok.save(path)
+        longest = max(len(t) for t in tok.encode(chunks))
+        (path / "abot_longest.json").write_text(json.dumps({"longest": longest}))
+    _barrier()
+    longest = json.loads((path / "abot_longest.json").read_text())["longest"]
+    return FastTokenizer.load(path), int(longest)
+
+
+def _rank() -> int:
+    return torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+
+
+def _barrier() -> None:
+    if torch.distributed.is_initialized():
+        torch.distributed.barrier()
+
+
+def _unwrap(model: nn.Module) -> AMLPolicy:
+    return model.module if hasattr(model, "module") else model  # type: ignore[return-value]
+
+
+def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    decay = [p for p in model.parameters() if p.ndim >= 2]
+    rest = [p for p in model.parameters() if p.ndim < 2]
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    """The newest complete checkpoint under ``out`` (or ``out`` itself if it is one)."""
+    out = Path(out)
+    if (out / "state.json").is_file():
+        return out
+    found = sorted((out / CHECKPOINTS).glob("step_*/state.json")) if out.is_dir() else []
+    return found[-1].parent if found else None
+
+
+def _save(
+    out: Path, step: int, model: AMLPolicy, ema: dict[str, torch.Tensor] | None,
+    opt: torch.optim.Optimizer, data: Data, loader: Any, gen: torch.Generator,
+    cfg: TrainConfig, keep: int,
+) -> Path:  # fmt: skip
+    from safetensors.torch import save_file
+
+    final = out / CHECKPOINTS / f"step_{step:07d}"
+    tmp = final.with_name(final.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    save_file(weights, str(tmp / "model.safetensors"))
+    if ema is not None:
+        save_file({k: v.cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+    torch.save(
+        {"optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
+         "generator": gen.get_state(), "numpy_rng": np.random.get_state()},
+        tmp / "optimizer.pt",
+    )  # fmt: skip
+    for name in ("abot_sources.json", "abot_stats.json"):
+        shutil.copy(Path(cfg.data) / "meta" / name, tmp / name)
+    if (out / "fast_tokenizer").is_dir():
+        shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
+    state = {
+        "step": step, "train": asdict(cfg), "policy": model.cfg.to_dict(),
+        "sampler": loader.state_dict(), "mode": data.ds.mode, "level": data.ds.level,
+    }  # fmt: skip
+    (tmp / "state.json").write_text(json.dumps(state, indent=1))
+    os.replace(tmp, final)
+    done = sorted((out / CHECKPOINTS).glob("step_???????"))
+    for old in done[:-keep]:
+        shutil.rmtree(old)
+    return final
+
+
+def _load_weights(model: nn.Module, path: Path, ema: bool = False) -> None:
+    from safetensors.torch import load_file
+
+    f = path / ("ema.safetensors" if ema and (path / "ema.safetensors").is_file() else "model.safetensors")
+    state = load_file(str(f))
+    own = model.state_dict()
+    bad = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
+    if bad:
+        raise ValueError(f"{f}: shapes differ from this model's for {bad[:3]}")
+    model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
+
+
+@torch.no_grad()
+def validate(model: AMLPolicy, data: Data, cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
+    """Validation MAE of the sampled chunks in unified units, overall and per dataset and
+    embodiment, over the valid (unmasked, in-episode) entries; also split by position (m),
+    rotation (rad) and gripper."""
+    if not len(data.val_frames) or model.flow is None:
+        return {}
+    was = model.training
+    model.eval()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    errs, masks, ds_ids, emb_ids = [], [], [], []
+    for i in range(0, len(data.val_frames), cfg.batch_size):
+        idx = data.val_frames[i : i + cfg.batch_size]
+        batch = data.ds.get_batch(idx)
+        tb = {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+        pred = model.sample(tb, steps=cfg.steps, generator=gen).float().cpu().numpy()
+        d = batch["dataset_id"]
+        p_u = data.ds.unnormalize_actions(pred, d)
+        t_u = data.ds.unnormalize_actions(batch["action"], d)
+        errs.append(np.abs(p_u - t_u))
+        masks.append(batch["action_mask"])
+        ds_ids.append(d)
+        emb_ids.append(batch["embodiment_id"])
+    err, mask = np.concatenate(errs), np.concatenate(masks)
+    ds_id, emb_id = np.concatenate(ds_ids), np.concatenate(emb_ids)
+    dims = {"pos": [0, 1, 2, 7, 8, 9], "rot": [3, 4, 5, 10, 11, 12], "grip": [6, 13]}
+
+    def block(rows: np.ndarray) -> dict[str, float]:
+        e, m = err[rows], mask[rows]
+        out = {"mae": float(e[m].mean()) if m.any() else float("nan")}
+        for name, cols in dims.items():
+            mm = m[..., cols]
+            out[f"mae_{name}"] = float(e[..., cols][mm].mean()) if mm.any() else float("nan")
+        return out
+
+    names = [d["name"] for d in data.ds.meta["datasets"]]
+    embodiments = list(data.ds.meta["embodiments"])
+    result: dict[str, Any] = {"overall": block(np.ones(len(err), dtype=bool))}
+    result["datasets"] = {names[int(d)]: block(ds_id == d) for d in np.unique(ds_id)}
+    result["embodiments"] = {embodiments[int(e)]: block(emb_id == e) for e in np.unique(emb_id)}
+    model.train(was)
+    return result
+
+
+def train(cfg: TrainConfig) -> Path:
+    """Runs (or resumes, if ``out`` holds a checkpoint) training; returns the final
+    checkpoint's folder."""
+    return run(cfg)[0]
+
+
+def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
+    """:func:`train`, also returning this rank's trained model."""
+    from abot.data.loader import make_loader
+
+    rank, world = _dist()
+    device = _device(cfg, rank)
+    out = Path(cfg.out)
+    torch.manual_seed(cfg.seed + rank)
+    np.random.seed(cfg.seed + rank)
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
+    data = Data(cfg, rank, world)
+    resume = latest_checkpoint(out) if (out / CHECKPOINTS).is_dir() else None
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+    _barrier()
+    pcfg = cfg.policy_config(data.cameras, data.vocabulary, data.image_size)
+    tokenizer = None
+    if cfg.head in ("fast", "both"):
+        tokenizer, longest = _fast_tokenizer(cfg, data, out)
+        # Room for twice the longest fitted sequence; longer targets are cut (and counted).
+        pcfg = replace(pcfg, fast_vocab=tokenizer.bpe_vocab_size, fast_len=2 * longest)
+    model = AMLPolicy(pcfg).to(device)
+    model.features.generator = gen  # type: ignore[assignment]
+    if cfg.init and resume is None:
+        src = latest_checkpoint(cfg.init)
+        if src is None:
+            raise FileNotFoundError(f"init {cfg.init!r}: no checkpoint there")
+        _load_weights(model, src, ema=True)
+    ema = {k: v.detach().clone() for k, v in model.state_dict().items()} if cfg.ema > 0 else None
+    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
+    step = 0
+    if resume is not None:
+        state = json.loads((resume / "state.json").read_text())
+        _load_weights(model, resume)
+        if ema is not None and (resume / "ema.safetensors").is_file():
+            from safetensors.torch import load_file
+
+            ema = {k: v.to(device) for k, v in load_file(str(resume / "ema.safetensors")).items()}
+        extra = torch.load(resume / "optimizer.pt", weights_only=False)
+        opt.load_state_dict(extra["optimizer"])
+        torch.set_rng_state(extra["torch_rng"])
+        gen.set_state(extra["generator"])
+        np.random.set_state(extra["numpy_rng"])
+        step = int(state["step"])
+        data.sampler.load_state_dict(state["sampler"])
+    ddp = (
+        nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+        if world > 1 else model
+    )  # fmt: skip
+    loader = make_loader(
+        data.ds, cfg.batch_size, data.sampler, num_workers=cfg.workers,
+        persistent_workers=cfg.workers > 0, drop_last=True,
+    )  # fmt: skip
+    autocast = device.type == "cuda"
+    metrics = (out / METRICS).open("a") if rank == 0 else None
+    bar = None
+    if rank == 0 and cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.max_steps, initial=step, desc="train", unit="step")
+    t0, seen = time.perf_counter(), 0
+    model.train()
+    last = resume
+    while step < cfg.max_steps:
+        for batch in loader:
+            if step >= cfg.max_steps:
+                break
+            for g in opt.param_groups:
+                g["lr"] = lr_at(cfg, step)
+            if cfg.action_noise > 0:
+                noise = torch.randn(batch["action"].shape, generator=gen) * cfg.action_noise
+                batch["action"] = batch["action"] + noise * batch["action_mask"]
+            fast_targets = None
+            if tokenizer is not None:
+                chunks = batch["action"].double().numpy()
+                fast_targets = _unwrap(ddp).fast.targets(tokenizer.encode(chunks))  # type: ignore[union-attr]
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
+                losses = ddp(batch, gen, fast_targets)
+            opt.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            gnorm = nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+            opt.step()
+            if ema is not None:
+                with torch.no_grad():
+                    for k, v in model.state_dict().items():
+                        if v.dtype.is_floating_point:
+                            ema[k].mul_(cfg.ema).add_(v.detach(), alpha=1 - cfg.ema)
+                        else:
+                            ema[k].copy_(v)
+            step += 1
+            seen += len(batch["action"]) * world
+            if bar is not None:
+                bar.update(1)
+            if metrics is not None and (step % cfg.log_every == 0 or step == cfg.max_steps):
+                rate = seen / (time.perf_counter() - t0)
+                row = {"step": step, "lr": lr_at(cfg, step - 1), "grad_norm": float(gnorm),
+                       "samples_per_s": rate, **{k: float(v.detach()) for k, v in losses.items()}}  # fmt: skip
+                metrics.write(json.dumps(row) + "\n")
+                metrics.flush()
+                if bar is not None:
+                    bar.set_postfix(loss=f"{row['loss']:.4f}")
+            if step % cfg.val_every == 0 or step == cfg.max_steps:
+                if rank == 0 and metrics is not None:
+                    v = validate(_with_ema(model, ema), data, cfg, device)
+                    metrics.write(json.dumps({"step": step, "validation": v}) + "\n")
+                    metrics.flush()
+            if step % cfg.ckpt_every == 0 or step == cfg.max_steps:
+                if rank == 0:
+                    last = _save(out, step, model, ema, opt, data, loader, gen, cfg, cfg.keep)
+                _barrier()
+        else:
+            data.sampler.set_epoch(data.sampler.epoch + 1)
+    if bar is not None:
+        bar.close()
+    if metrics is not None:
+        metrics.close()
+    _barrier()
+    if last is None:
+        last = latest_checkpoint(out)
+    assert last is not None
+    return last, model
+
+
+def _with_ema(model: AMLPolicy, ema: dict[str, torch.Tensor] | None) -> AMLPolicy:
+    if ema is None:
+        return model
+    import copy
+
+    shadow = copy.deepcopy(model)
+    shadow.load_state_dict(ema)
+    return shadow

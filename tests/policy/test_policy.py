@@ -1,0 +1,296 @@
+"""Feature providers, the FAST head, training (resume, DDP), inference and closed loop."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from abot.policy.features import EmbeddedFeatures, Fused3D, random_shift, vocabulary
+from abot.policy.train import TrainConfig, latest_checkpoint, lr_at, override, train
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _batch(b=3, size=32, cams=("main",)):
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "instruction": ["reach the goal", "press the button", "open a zebra"][:b],
+        "observation.state": torch.randn(b, 14, generator=g),
+        "camera_mask": torch.ones(b, len(cams), dtype=torch.bool),
+    }
+    for c in cams:
+        batch["observation.images." + c] = torch.randint(0, 255, (b, 3, size, size), generator=g,
+                                                         dtype=torch.uint8)  # fmt: skip
+    return batch
+
+
+def test_embedded_features_tokens_and_masks():
+    voc = vocabulary(["Reach the goal!", "press the button"])
+    assert voc == ["button", "goal", "press", "reach", "the"]
+    f = EmbeddedFeatures(["main", "wrist"], voc, dim=32, state_token=True).eval()
+    batch = _batch(cams=("main", "wrist"))
+    batch["camera_mask"][1, 1] = False
+    tokens, mask = f(batch)
+    assert tokens.shape == (3, 16 + 2 * 64 + 1, 32) and mask.shape == (3, 16 + 2 * 64 + 1)
+    ids, word_mask = f.token_ids(batch["instruction"])
+    assert ids[0, :3].tolist() == [5, 6, 3] and word_mask[0].sum() == 3
+    assert ids[2, :3].tolist() == [1, 1, 1]  # unknown words share one id
+    assert not mask[1, 16 + 64 : 16 + 128].any() and mask[1, 16:80].all()
+    assert mask[:, -1].all()
+
+
+def test_random_shift_is_a_bounded_translation():
+    x = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).reshape(2, 3, 8, 8)
+    assert torch.equal(random_shift(x, 0, None), x)
+    g = torch.Generator().manual_seed(1)
+    y = random_shift(x, 2, g)
+    assert y.shape == x.shape
+    padded = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="replicate")
+    for i in range(2):  # each output is one 8×8 window of the padded image
+        hits = [(dy, dx) for dy in range(5) for dx in range(5)
+                if torch.equal(padded[i, :, dy : dy + 8, dx : dx + 8], y[i])]  # fmt: skip
+        assert hits
+
+
+@pytest.mark.parametrize("mode", ["cross_attn", "concat", "qformer"])
+def test_3d_fusion_modes_with_a_stand_in_encoder(mode):
+    base = EmbeddedFeatures(["main"], ["reach"], dim=32).eval()
+
+    class StandIn(torch.nn.Module):  # a VGGT-like contract: images -> (B, L3, dim3)
+        def __init__(self):
+            super().__init__()
+            self.proj = torch.nn.Linear(3, 24)
+
+        def forward(self, batch):
+            x = batch["observation.images.main"].float().flatten(2).transpose(1, 2)[:, :10]
+            return self.proj(x / 255)
+
+    fused = Fused3D(base, StandIn(), dim3=24, mode=mode, queries=5).eval()
+    batch = _batch()
+    t0, m0 = base(batch)
+    t, m = fused(batch)
+    extra = {"cross_attn": 0, "concat": 10, "qformer": 5}[mode]
+    assert t.shape == (3, t0.shape[1] + extra, 32) and m.shape == t.shape[:2]
+    if mode == "cross_attn":
+        assert torch.equal(t, t0)  # zero-initialised gate: a fresh fusion changes nothing
+        with torch.no_grad():
+            fused.gate.fill_(1.0)
+        assert not torch.allclose(fused(batch)[0], t0)
+    (fused(batch)[0].sum()).backward()
+    assert fused.encoder.proj.weight.grad is not None and fused.encoder.proj.weight.grad.abs().sum() > 0
+
+
+def test_vlm_adapter_on_a_tiny_qwen3_vl(tmp_path):
+    pytest.importorskip("transformers")
+    from vlm_fixture import tiny_qwen3_vl
+
+    from abot.policy.vlm import VLMFeatures
+
+    folder = tiny_qwen3_vl(tmp_path / "qwen")
+    batch = _batch(b=2, size=64)
+    last = VLMFeatures.from_pretrained(folder, cameras=("main",)).eval()
+    tokens, mask = last(batch)
+    # Independent path: the model's own forward from token ids.
+    enc = last.processor(text=last._prompts(batch)[0], images=last._prompts(batch)[1],
+                         return_tensors="pt", padding=True)  # fmt: skip
+    with torch.no_grad():
+        ref = last.vlm(**enc, output_hidden_states=True).hidden_states
+    m = enc["attention_mask"].bool()
+    assert torch.equal(mask, m)
+    assert torch.allclose(tokens[m], ref[-1][m], atol=1e-5)
+    mid = VLMFeatures(last.vlm, last.processor, ("main",), layer="intermediate").eval()
+    assert torch.allclose(mid(batch)[0][m], ref[1][m], atol=1e-5)  # round(0.7 * 2) = 1
+    everything = VLMFeatures(last.vlm, last.processor, ("main",), layer="all").eval()
+    assert everything.dim == 128
+    assert torch.allclose(everything(batch)[0][m], torch.cat(ref[1:], -1)[m], atol=1e-5)
+    q = VLMFeatures(last.vlm, last.processor, ("main",), action_queries=64).eval()
+    qt, qm = q(batch)
+    assert qt.shape == (2, 64, 64) and qm.all()
+    other = dict(batch, **{"observation.images.main": 255 - batch["observation.images.main"]})
+    assert not torch.allclose(last(other)[0], tokens)  # the image reaches the features
+    with pytest.raises(FileNotFoundError, match="Qwen3-VL checkpoint"):
+        VLMFeatures.from_pretrained(tmp_path / "missing")
+
+
+def test_vlm_features_drive_the_action_expert(tmp_path):
+    pytest.importorskip("transformers")
+    from vlm_fixture import tiny_qwen3_vl
+
+    from abot.policy.model import AMLPolicy, PolicyConfig
+
+    folder = tiny_qwen3_vl(tmp_path / "qwen")
+    cfg = PolicyConfig(size="tiny", features=f"vlm:{folder}", cameras=("main",), action_queries=8)
+    policy = AMLPolicy(cfg)
+    batch = _batch(b=2, size=64)
+    batch["action"] = torch.randn(2, 16, 14)
+    batch["action_mask"] = torch.ones(2, 16, 14, dtype=torch.bool)
+    opt = torch.optim.SGD(policy.parameters(), lr=0.1)
+    for _ in range(3):  # the zero-initialised output layers pass no gradient on the first step
+        opt.zero_grad()
+        loss = policy(batch)["loss"]
+        loss.backward()
+        opt.step()
+    assert torch.isfinite(loss)
+    grads = [p.grad for p in policy.features.vlm.parameters() if p.grad is not None]
+    assert grads and any(g.abs().sum() > 0 for g in grads)  # trained end to end
+    assert policy.sample(batch, steps=2).shape == (2, 16, 14)
+
+
+def test_fast_head_learns_token_sequences_and_counts_failures():
+    from abot.policy.fast_head import FastHead, decode_tokens
+    from abot_core.fast import FastTokenizer
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 1, 16)[:, None]
+    chunks = np.sin(2 * np.pi * (t + rng.random((40, 1, 14)))) * 0.5
+    tok = FastTokenizer.fit(chunks, scale=10, vocab_size=300)
+    seqs = tok.encode(chunks[:4])
+    torch.manual_seed(0)
+    head = FastHead(cond_dim=8, vocab=tok.bpe_vocab_size, max_len=2 * max(map(len, seqs)),
+                    width=64)  # fmt: skip
+    cond = torch.eye(8)[:4, None, :].repeat(1, 2, 1)  # one distinct condition per sequence
+    cmask = torch.ones(4, 2, dtype=torch.bool)
+    targets = head.targets(seqs)
+    opt = torch.optim.AdamW(head.parameters(), lr=3e-3)
+    for _ in range(300):
+        loss = head.loss(targets, cond, cmask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    head.eval()
+    out = head.generate(cond, cmask)
+    assert out == seqs
+    actions, valid = decode_tokens(tok, out, 16, 14)
+    assert valid.all()
+    np.testing.assert_allclose(actions, tok.decode(seqs, 16, 14), atol=0)
+    _, valid = decode_tokens(tok, [[tok.bpe_vocab_size + 5], seqs[0][:-3]], 16, 14)
+    assert not valid.any()  # garbage is flagged, never silently a zero action
+
+
+def test_schedule_and_overrides():
+    cfg = TrainConfig(lr=1e-3, min_lr=1e-4, warmup=10, max_steps=110)
+    assert lr_at(cfg, 0) == pytest.approx(1e-4) and lr_at(cfg, 9) == pytest.approx(1e-3)
+    assert lr_at(cfg, 60) == pytest.approx(5.5e-4) and lr_at(cfg, 110) == pytest.approx(1e-4)
+    c = override(cfg, ["size=tiny", "lr=0.5", "cameras=main,wrist", "state_token=true"])
+    assert (c.size, c.lr, c.cameras, c.state_token) == ("tiny", 0.5, ("main", "wrist"), True)
+    with pytest.raises(ValueError, match="KEY one of"):
+        override(cfg, ["nope=1"])
+    with pytest.raises(ValueError, match="not a valid"):
+        override(cfg, ["lr=fast"])
+
+
+def _cfg(data, out, **kw):
+    base = TrainConfig(data=str(data), out=str(out), size="tiny", batch_size=8, max_steps=6,
+                       warmup=2, k_draws=2, log_every=1, val_every=3, val_frames=16,
+                       ckpt_every=3, progress=False, ema=0.9)  # fmt: skip
+    return replace(base, **kw)
+
+
+def _weights(ckpt):
+    from safetensors.torch import load_file
+
+    return load_file(str(Path(ckpt) / "model.safetensors"))
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_resumed_training_ends_with_the_same_weights(mw_uniact, tmp_path, workers):
+    full = train(_cfg(mw_uniact, tmp_path / "full", workers=workers))
+    # Stop after the step-3 checkpoint, then resume to step 6.
+    train(_cfg(mw_uniact, tmp_path / "cut", workers=workers, max_steps=3))
+    resumed = train(_cfg(mw_uniact, tmp_path / "cut", workers=workers))
+    a, b = _weights(full), _weights(resumed)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    rows = [json.loads(x) for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in rows if "loss" in r]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    val = [r["validation"] for r in rows if "validation" in r]
+    assert val and set(val[-1]) == {"overall", "datasets", "embodiments"}
+    assert 0 < val[-1]["overall"]["mae_pos"] < 0.05  # metres per step, unnormalised
+
+
+def test_fast_and_flow_heads_train_together(mw_uniact, tmp_path):
+    ckpt = train(_cfg(mw_uniact, tmp_path / "both", head="both", max_steps=3, fast_vocab=256))
+    rows = [json.loads(x) for x in (tmp_path / "both" / "metrics.jsonl").read_text().splitlines()]
+    assert all("fast" in r and "flow" in r for r in rows if "loss" in r)
+    assert (ckpt / "fast_tokenizer" / "tokenizer.json").is_file()
+
+
+def test_sft_starts_from_a_checkpoint(mw_uniact, tmp_path):
+    first = train(_cfg(mw_uniact, tmp_path / "pre", max_steps=3, ema=0.0))
+    sft = _cfg(mw_uniact, tmp_path / "sft", max_steps=1, lr=0.0, min_lr=0.0, warmup=1,
+               init=str(first), dropout=0.1, action_noise=0.05, ema=0.0)  # fmt: skip
+    after = train(sft)
+    a, b = _weights(first), _weights(after)
+    assert all(torch.equal(a[k], b[k]) for k in a)  # lr 0: the weights are the checkpoint's
+
+
+def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
+    out = tmp_path / "run"
+    script = tmp_path / "ddp.py"
+    script.write_text(
+        "import sys, torch\n"
+        "from safetensors.torch import save_file\n"
+        "from abot.policy.train import TrainConfig, run\n"
+        f"cfg = TrainConfig(data={str(mw_uniact)!r}, out={str(out)!r}, size='tiny', "
+        "batch_size=4, max_steps=3, k_draws=1, val_every=100, ckpt_every=100, progress=False)\n"
+        "ckpt, model = run(cfg)\n"
+        "rank = torch.distributed.get_rank()\n"
+        "save_file({k: v.contiguous() for k, v in model.state_dict().items()},"
+        " f'{cfg.out}/rank{rank}.safetensors')\n"
+    )
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+         "--master_port", "29517", str(script)],
+        check=True, env=env, cwd=ROOT, timeout=300,
+    )  # fmt: skip
+    from safetensors.torch import load_file
+
+    r0, r1 = load_file(str(out / "rank0.safetensors")), load_file(str(out / "rank1.safetensors"))
+    assert r0.keys() == r1.keys() and all(torch.equal(r0[k], r1[k]) for k in r0)
+    saved = _weights(latest_checkpoint(out))
+    assert all(torch.equal(saved[k], r0[k]) for k in r0)
+    assert json.loads((latest_checkpoint(out) / "state.json").read_text())["step"] == 3
+
+
+def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, tmp_path):
+    from abot.data.loader import UniActDataset
+    from abot.policy.evaluate import closed_loop, validation_mae
+    from abot.policy.inference import TrainedPolicy
+    from abot_core.codec import to_unified
+
+    ckpt = train(_cfg(mw_uniact, tmp_path / "run", max_steps=3))
+    policy = TrainedPolicy(ckpt, steps=2, execute=4)
+    assert policy.sim_cameras == ("corner",) and policy.cfg.image_size == 32
+    state = np.zeros(39)
+    state[:4] = [0.0, 0.6, 0.2, 1.0]
+    obs = {"state": state, "instruction": "reach the goal",
+           "images": {"corner": np.zeros((48, 48, 3), np.uint8)}}  # resized to 32
+    policy.reset("reach-v3", "reach the goal", 0)
+    u = policy.predict_unified(obs)
+    policy.reset("reach-v3", "reach the goal", 0)
+    native = policy.predict(obs)
+    assert u.shape == (16, 14) and native.shape == (16, 4)
+    back, _ = to_unified(native, np.repeat(state[None], 16, 0), policy.spec)
+    np.testing.assert_allclose(back[:, 7:10], u[:, 7:10], atol=1e-9)  # positions round-trip
+    assert np.all(u[:, :7] == 0)  # the left arm is padding
+    policy.reset("reach-v3", "reach the goal", 0)
+    assert policy.act(obs).shape == (1, 4)
+    with pytest.raises(ValueError, match="observation\\['state'\\]"):
+        policy.predict({**obs, "state": np.zeros(5)})
+    mae = validation_mae(ckpt)
+    ds = UniActDataset(mw_uniact)
+    assert set(mae["datasets"]) == {d["name"] for d in ds.meta["datasets"]}
+    summary = closed_loop(ckpt, "metaworld", ("reach-v3",), 1, tmp_path / "eval", workers=1,
+                          progress=False, time_limit=120)  # fmt: skip
+    r = json.loads((tmp_path / "eval" / "results.jsonl").read_text().splitlines()[0])
+    assert summary["overall"]["episodes"] == 1 and r["steps"] > 0
+    assert r["success"] or r["reason"].startswith("not solved")  # ran to the end, no fault
