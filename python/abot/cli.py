@@ -174,8 +174,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo.add_argument("--eval-episodes", type=int, default=10, help="evaluated per task")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--workers", type=int, default=2)
-    demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                      help="override a training setting (abot.policy.train.TrainConfig)")
+    demo.add_argument("--tasks", nargs="*", help="MetaWorld tasks (default: MT10)")
+    demo.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a training setting (abot.policy.train.TrainConfig)",
+    )
     fk = sub.add_parser(
         "fk-demo",
         help="convert a real arm's joint trajectory to end-effector deltas, checked against "
@@ -185,12 +191,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     fk.add_argument("--steps", type=int, default=2000, help="trajectory length")
     fk.add_argument("--seed", type=int, default=0)
     tr = sub.add_parser("train", help="train the AML policy on a UniACT dataset")
-    tr.add_argument("--config", default="default",
-                    help="a recipe (default, pretrain, sft, demo) or a JSON file of settings")
+    tr.add_argument(
+        "--config",
+        default="default",
+        help="a recipe (default, pretrain, sft, demo) or a JSON file of settings",
+    )
     tr.add_argument("--data", help="the UniACT dataset folder")
     tr.add_argument("--out", help="run folder (resumed if it holds a checkpoint)")
-    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override a setting of abot.policy.train.TrainConfig")
+    tr.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a setting of abot.policy.train.TrainConfig",
+    )
     evp = sub.add_parser("eval", help="validation MAE and closed-loop success of a checkpoint")
     evp.add_argument("checkpoint", help="a checkpoint folder or a training run folder")
     evp.add_argument("--suite", choices=["metaworld", "aloha"], help="also run closed loop")
@@ -260,8 +274,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "demo":
             from abot.demo import run
 
+            from abot.sim.metaworld_suite import TRAIN_TASKS
+
+            tasks = tuple(args.tasks or TRAIN_TASKS)
             return run(args.out, args.episodes, args.eval_episodes, args.seed, args.workers,
-                       args.set)  # fmt: skip
+                       args.set, tasks)  # fmt: skip
         if args.command == "fk-demo":
             from abot.fk_demo import run as fk_run
 

@@ -1,10 +1,10 @@
 """``abot demo`` (``make demo``): the whole job on one machine, downloading nothing.
 
-1. record MetaWorld's MT10 with the scripted experts (one 64×64 camera),
+1. record MetaWorld's MT10 with the scripted experts (two 64×64 cameras),
 2. convert it to a UniACT dataset (cleaning, exact statistics),
 3. draw the sampling diagnostics,
-4. train the "small" AML policy as a VLA — camera image + proprioception (the hand's pose and
-   gripper, no object state) + instruction,
+4. train the "small" AML policy as a VLA — camera images + proprioception (the hand's pose
+   and gripper, no object state) + instruction,
 5. evaluate it: validation MAE and closed-loop success with Wilson intervals,
 6. write the plots (loss curves, sampling diagnostics, rollout GIFs) and a summary to
    ``runs/demo/``.
@@ -22,6 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from abot.sim.metaworld_suite import TRAIN_TASKS
+
+# Two views: goals hang in the air, and one oblique 64×64 view cannot tell their depth.
+CAMERAS = {"corner": "main", "topview": "top"}
 
 
 def _stage(name: str) -> None:
@@ -66,6 +69,7 @@ def run(
     seed: int = 0,
     workers: int = 2,
     overrides: list[str] | None = None,
+    tasks: tuple[str, ...] = tuple(TRAIN_TASKS),
 ) -> int:
     from abot.data.convert import convert
     from abot.data.loader import UniActDataset
@@ -80,11 +84,12 @@ def run(
     out = Path(out)
     t0 = time.perf_counter()
     times: dict[str, float] = {}
-    raw, uni = out / "data" / "metaworld_mt10", out / "data" / "uniact"
-    _stage(f"1. record MT10 with the scripted experts ({episodes} episodes per task)")
+    raw, uni = out / "data" / "metaworld", out / "data" / "uniact"
+    _stage(f"1. record {len(tasks)} MetaWorld tasks with the scripted experts "
+           f"({episodes} episodes per task)")  # fmt: skip
     t = time.perf_counter()
     if not (raw / META_SIM).is_file():
-        record("metaworld", list(TRAIN_TASKS), episodes, raw, cameras=["corner"], size=64,
+        record("metaworld", list(tasks), episodes, raw, cameras=list(CAMERAS), size=64,
                seed=seed, workers=workers)  # fmt: skip
     else:
         print(f"{raw} is complete; kept")
@@ -92,7 +97,11 @@ def run(
     _stage("2. convert to UniACT")
     t = time.perf_counter()
     if not (uni / "meta" / "abot_stats.json").is_file():
-        convert([parse_source(f"metaworld:{raw}")], uni, workers=workers)
+        src = parse_source(f"metaworld:{raw}")
+        keys = {f"observation.images.{c}": name for c, name in CAMERAS.items()}
+        src = replace(src, cameras=keys,
+                      exclude_cameras=tuple(c for c in src.exclude_cameras if c not in keys))  # fmt: skip
+        convert([src], uni, workers=workers)
     else:
         print(f"{uni} is complete; kept")
     times["convert"] = time.perf_counter() - t
@@ -113,7 +122,7 @@ def run(
     mae = validation_mae(ckpt)
     print("validation MAE on held-out episodes (unified units):")
     print(mae_table(mae))
-    summary = closed_loop(ckpt, "metaworld", tuple(TRAIN_TASKS), eval_episodes, out / "eval",
+    summary = closed_loop(ckpt, "metaworld", tuple(tasks), eval_episodes, out / "eval",
                           seed=seed, videos=1, workers=workers, progress=False)  # fmt: skip
     times["evaluate"] = time.perf_counter() - t
     _stage("6. plots and summary")
@@ -124,7 +133,7 @@ def run(
     }  # fmt: skip
     (out / "demo_summary.json").write_text(json.dumps(result, indent=1, default=str))
     print(f"plots: {loss_png}, {out / 'sampling'}/*.png, {out / 'eval' / 'videos'}/*.gif")
-    print(f"\nclosed-loop success on MT10 ({eval_episodes} evaluation episodes per task, "
+    print(f"\nclosed-loop success ({eval_episodes} evaluation episodes per task, "
           "seeds disjoint from the recorded ones):")  # fmt: skip
     print(table(summary))
     secs = ", ".join(f"{k} {v / 60:.1f} min" for k, v in result["seconds"].items())

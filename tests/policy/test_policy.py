@@ -85,7 +85,10 @@ def test_3d_fusion_modes_with_a_stand_in_encoder(mode):
             fused.gate.fill_(1.0)
         assert not torch.allclose(fused(batch)[0], t0)
     (fused(batch)[0].sum()).backward()
-    assert fused.encoder.proj.weight.grad is not None and fused.encoder.proj.weight.grad.abs().sum() > 0
+    assert (
+        fused.encoder.proj.weight.grad is not None
+        and fused.encoder.proj.weight.grad.abs().sum() > 0
+    )
 
 
 def test_vlm_adapter_on_a_tiny_qwen3_vl(tmp_path):
@@ -220,6 +223,8 @@ def test_fast_and_flow_heads_train_together(mw_uniact, tmp_path):
     ckpt = train(_cfg(mw_uniact, tmp_path / "both", head="both", max_steps=3, fast_vocab=256))
     rows = [json.loads(x) for x in (tmp_path / "both" / "metrics.jsonl").read_text().splitlines()]
     assert all("fast" in r and "flow" in r for r in rows if "loss" in r)
+    fast = [r["validation_fast"] for r in rows if "validation_fast" in r][-1]
+    assert fast["chunks"] == 16 and 0 <= fast["decode_failures"] <= 16  # counted, not hidden
     assert (ckpt / "fast_tokenizer" / "tokenizer.json").is_file()
 
 
@@ -272,8 +277,11 @@ def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, 
     assert policy.sim_cameras == ("corner",) and policy.cfg.image_size == 32
     state = np.zeros(39)
     state[:4] = [0.0, 0.6, 0.2, 1.0]
-    obs = {"state": state, "instruction": "reach the goal",
-           "images": {"corner": np.zeros((48, 48, 3), np.uint8)}}  # resized to 32
+    obs = {
+        "state": state,
+        "instruction": "reach the goal",
+        "images": {"corner": np.zeros((48, 48, 3), np.uint8)},
+    }  # resized to 32
     policy.reset("reach-v3", "reach the goal", 0)
     u = policy.predict_unified(obs)
     policy.reset("reach-v3", "reach the goal", 0)

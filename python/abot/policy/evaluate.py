@@ -75,6 +75,8 @@ def closed_loop(
 
 def mae_table(v: dict[str, Any]) -> str:
     """Validation MAE as a plain-text table."""
+    if not v:
+        return "(no validation episodes: every task has a single episode)"
     rows = [("group", "MAE", "pos (m)", "rot (rad)", "gripper")]
     groups = [("overall", v["overall"])]
     groups += [(f"dataset {k}", b) for k, b in v.get("datasets", {}).items()]

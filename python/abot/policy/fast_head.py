@@ -37,7 +37,9 @@ class FastHead(nn.Module):
         self.norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, vocab + 2)
 
-    def _logits(self, seq: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor) -> torch.Tensor:
+    def _logits(
+        self, seq: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor
+    ) -> torch.Tensor:
         n = seq.shape[1]
         causal = torch.triu(torch.full((n, n), float("-inf"), device=seq.device), 1)
         x = self.embed(seq) + self.pos[:n]
@@ -46,7 +48,9 @@ class FastHead(nn.Module):
         )
         return self.out(self.norm(x))
 
-    def targets(self, tokens: Sequence[Sequence[int]], device: torch.device | str = "cpu") -> torch.Tensor:
+    def targets(
+        self, tokens: Sequence[Sequence[int]], device: torch.device | str = "cpu"
+    ) -> torch.Tensor:
         """(B, max_len + 1) targets: each sequence (cut to max_len) then EOS, padded with -1."""
         out = torch.full((len(tokens), self.max_len + 1), PAD, dtype=torch.long)
         for i, t in enumerate(tokens):
@@ -54,7 +58,9 @@ class FastHead(nn.Module):
             out[i, : len(t)] = torch.tensor(t, dtype=torch.long)
         return out.to(device)
 
-    def loss(self, targets: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor) -> torch.Tensor:
+    def loss(
+        self, targets: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor
+    ) -> torch.Tensor:
         """Mean next-token cross-entropy; ``targets`` from :meth:`targets`."""
         bos = torch.full((len(targets), 1), self.bos, dtype=torch.long, device=targets.device)
         inputs = torch.cat([bos, targets[:, :-1].clamp_min(0)], dim=1)

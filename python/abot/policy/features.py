@@ -175,7 +175,9 @@ class Fused3D(FeatureProvider):
         self.proj = nn.Linear(dim3, base.dim)
         self.norm = nn.LayerNorm(base.dim)
         self.attn = nn.MultiheadAttention(base.dim, heads, batch_first=True)
-        self.queries = nn.Parameter(torch.randn(queries, base.dim) * 0.02) if mode == "qformer" else None
+        self.queries = (
+            nn.Parameter(torch.randn(queries, base.dim) * 0.02) if mode == "qformer" else None
+        )
         # Zero-initialised output: a fresh fusion leaves the provider's tokens unchanged.
         self.gate = nn.Parameter(torch.zeros(base.dim)) if mode == "cross_attn" else None
 

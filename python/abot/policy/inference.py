@@ -76,7 +76,9 @@ class TrainedPolicy:
         self.action_stats, self.state_stats = group["action"], group["observation.state"]
         self.mask = np.asarray(self.spec.mask, dtype=bool)
         if camera_map is None:
-            inverse = {v: k.removeprefix("observation.images.") for k, v in entry["cameras"].items()}
+            inverse = {
+                v: k.removeprefix("observation.images.") for k, v in entry["cameras"].items()
+            }
             camera_map = {c: inverse.get(c, c) for c in self.cfg.cameras}
         self.camera_map = camera_map
         self.model = AMLPolicy(self.cfg)
@@ -112,7 +114,8 @@ class TrainedPolicy:
         state = np.asarray(observation["state"], dtype=np.float64)
         if state.shape != (self.spec.state_dim,):
             raise ValueError(
-                f"observation['state']: shape {state.shape}, the spec expects ({self.spec.state_dim},)"
+                f"observation['state']: shape {state.shape}, the spec expects "
+                f"({self.spec.state_dim},)"
             )
         u = self._unified_state(state)
         s = codec.normalize(u[None], self.state_stats, mode=self.mode, mask=self.mask)
@@ -129,9 +132,14 @@ class TrainedPolicy:
             img = torch.from_numpy(np.ascontiguousarray(images[key])).permute(2, 0, 1)[None]
             size = self.cfg.image_size
             if size and img.shape[-2:] != (size, size):
-                img = torch.nn.functional.interpolate(
-                    img.float(), size=(size, size), mode="bilinear", antialias=True
-                ).round().clamp(0, 255).to(torch.uint8)
+                img = (
+                    torch.nn.functional.interpolate(
+                        img.float(), size=(size, size), mode="bilinear", antialias=True
+                    )
+                    .round()
+                    .clamp(0, 255)
+                    .to(torch.uint8)
+                )
             batch["observation.images." + cam] = img
         return batch
 

@@ -98,12 +98,25 @@ class TrainConfig:
 RECIPES: dict[str, TrainConfig] = {
     "default": TrainConfig(),
     "pretrain": TrainConfig(head="both", lr=3e-4, max_steps=20_000, ema=0.999),
-    "sft": TrainConfig(lr=5e-5, min_lr=5e-6, warmup=50, dropout=0.1, action_noise=0.02,
-                       max_steps=5_000, ema=0.999),  # fmt: skip
-    # make demo: the small policy from one camera, proprioception and the instruction.
-    "demo": TrainConfig(size="small", batch_size=64, max_steps=3000, lr=5e-4, min_lr=2e-5,
-                        warmup=200, ema=0.995, val_every=1000, ckpt_every=500,
-                        workers=1),  # fmt: skip
+    "sft": TrainConfig(
+        lr=5e-5, min_lr=5e-6, warmup=50, dropout=0.1, action_noise=0.02, max_steps=5_000, ema=0.999
+    ),  # fmt: skip
+    # make demo: the small policy from two cameras, proprioception and the instruction; two
+    # noise draws per sample (not 4) to fit about 20 minutes on 2 CPU cores.
+    "demo": TrainConfig(
+        size="small",
+        k_draws=2,
+        log_every=50,
+        batch_size=64,
+        max_steps=3000,
+        lr=5e-4,
+        min_lr=2e-5,
+        warmup=200,
+        ema=0.995,
+        val_every=1000,
+        ckpt_every=500,
+        workers=1,
+    ),  # fmt: skip
 }
 
 
@@ -237,10 +250,6 @@ def _barrier() -> None:
         torch.distributed.barrier()
 
 
-def _unwrap(model: nn.Module) -> AMLPolicy:
-    return model.module if hasattr(model, "module") else model  # type: ignore[return-value]
-
-
 def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
     decay = [p for p in model.parameters() if p.ndim >= 2]
     rest = [p for p in model.parameters() if p.ndim < 2]
@@ -273,7 +282,7 @@ def _save(
         save_file({k: v.cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
     torch.save(
         {"optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
-         "generator": gen.get_state(), "numpy_rng": np.random.get_state()},
+         "generator": gen.get_state()},
         tmp / "optimizer.pt",
     )  # fmt: skip
     for name in ("abot_sources.json", "abot_stats.json"):
@@ -295,7 +304,9 @@ def _save(
 def _load_weights(model: nn.Module, path: Path, ema: bool = False) -> None:
     from safetensors.torch import load_file
 
-    f = path / ("ema.safetensors" if ema and (path / "ema.safetensors").is_file() else "model.safetensors")
+    f = path / (
+        "ema.safetensors" if ema and (path / "ema.safetensors").is_file() else "model.safetensors"
+    )
     state = load_file(str(f))
     own = model.state_dict()
     bad = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
@@ -305,7 +316,38 @@ def _load_weights(model: nn.Module, path: Path, ema: bool = False) -> None:
 
 
 @torch.no_grad()
-def validate(model: AMLPolicy, data: Data, cfg: TrainConfig, device: torch.device) -> dict[str, Any]:
+def validate_fast(
+    model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any
+) -> dict[str, Any]:
+    """The FAST head on the validation frames: greedy tokens decoded by the tokenizer's
+    relaxed decode; chunks that do not decode are counted (never scored as zero actions), the
+    MAE (unified units) is over the ones that do."""
+    from abot.policy.fast_head import decode_tokens
+
+    was = model.training
+    model.eval()
+    failures, errs = 0, []
+    for i in range(0, len(data.val_frames), cfg.batch_size):
+        batch = data.ds.get_batch(data.val_frames[i : i + cfg.batch_size])
+        tb = {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+        actions, valid = decode_tokens(tokenizer, model.sample_tokens(tb), cfg.horizon)
+        failures += int((~valid).sum())
+        d = batch["dataset_id"]
+        p_u = data.ds.unnormalize_actions(actions, d)
+        t_u = data.ds.unnormalize_actions(batch["action"], d)
+        m = batch["action_mask"] & valid[:, None, None]
+        errs.append(np.abs(p_u - t_u)[m])
+    model.train(was)
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    n = len(data.val_frames)
+    return {"chunks": n, "decode_failures": failures,
+            "mae": float(e.mean()) if len(e) else float("nan")}  # fmt: skip
+
+
+@torch.no_grad()
+def validate(
+    model: AMLPolicy, data: Data, cfg: TrainConfig, device: torch.device
+) -> dict[str, Any]:
     """Validation MAE of the sampled chunks in unified units, overall and per dataset and
     embodiment, over the valid (unmasked, in-episode) entries; also split by position (m),
     rotation (rad) and gripper."""
@@ -362,7 +404,6 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     device = _device(cfg, rank)
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed + rank)
-    np.random.seed(cfg.seed + rank)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
     data = Data(cfg, rank, world)
     resume = latest_checkpoint(out) if (out / CHECKPOINTS).is_dir() else None
@@ -397,9 +438,12 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         opt.load_state_dict(extra["optimizer"])
         torch.set_rng_state(extra["torch_rng"])
         gen.set_state(extra["generator"])
-        np.random.set_state(extra["numpy_rng"])
         step = int(state["step"])
         data.sampler.load_state_dict(state["sampler"])
+        if rank == 0 and (out / METRICS).is_file():  # drop what ran after that checkpoint
+            rows = (out / METRICS).read_text().splitlines()
+            kept = [r for r in rows if r.strip() and json.loads(r)["step"] <= step]
+            (out / METRICS).write_text("".join(x + "\n" for x in kept))
     ddp = (
         nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
         if world > 1 else model
@@ -427,10 +471,11 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             if cfg.action_noise > 0:
                 noise = torch.randn(batch["action"].shape, generator=gen) * cfg.action_noise
                 batch["action"] = batch["action"] + noise * batch["action_mask"]
-            fast_targets = None
+            fast_targets, cut = None, 0
             if tokenizer is not None:
-                chunks = batch["action"].double().numpy()
-                fast_targets = _unwrap(ddp).fast.targets(tokenizer.encode(chunks))  # type: ignore[union-attr]
+                seqs = tokenizer.encode(batch["action"].double().numpy())
+                cut = sum(len(t) > pcfg.fast_len for t in seqs)
+                fast_targets = model.fast.targets(seqs)  # type: ignore[union-attr]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
                 losses = ddp(batch, gen, fast_targets)
             opt.zero_grad(set_to_none=True)
@@ -451,15 +496,22 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             if metrics is not None and (step % cfg.log_every == 0 or step == cfg.max_steps):
                 rate = seen / (time.perf_counter() - t0)
                 row = {"step": step, "lr": lr_at(cfg, step - 1), "grad_norm": float(gnorm),
-                       "samples_per_s": rate, **{k: float(v.detach()) for k, v in losses.items()}}  # fmt: skip
+                       "samples_per_s": rate,
+                       **{k: float(v.detach()) for k, v in losses.items()}}  # fmt: skip
+                if tokenizer is not None:
+                    row["fast_targets_cut"] = cut
                 metrics.write(json.dumps(row) + "\n")
                 metrics.flush()
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.4f}")
             if step % cfg.val_every == 0 or step == cfg.max_steps:
                 if rank == 0 and metrics is not None:
-                    v = validate(_with_ema(model, ema), data, cfg, device)
-                    metrics.write(json.dumps({"step": step, "validation": v}) + "\n")
+                    shadow = _with_ema(model, ema)
+                    v = validate(shadow, data, cfg, device)
+                    row = {"step": step, "validation": v}
+                    if tokenizer is not None and len(data.val_frames):
+                        row["validation_fast"] = validate_fast(shadow, data, cfg, tokenizer)
+                    metrics.write(json.dumps(row) + "\n")
                     metrics.flush()
             if step % cfg.ckpt_every == 0 or step == cfg.max_steps:
                 if rank == 0:

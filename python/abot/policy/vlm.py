@@ -53,7 +53,9 @@ class VLMFeatures(FeatureProvider):
         text = model.config.text_config
         self.n_layers, hidden = text.num_hidden_layers, text.hidden_size
         self.dim = hidden * self.n_layers if layer == "all" else hidden
-        self.queries = nn.Parameter(torch.randn(action_queries, hidden) * 0.02) if action_queries else None
+        self.queries = (
+            nn.Parameter(torch.randn(action_queries, hidden) * 0.02) if action_queries else None
+        )
         if freeze:
             for p in self.vlm.parameters():
                 p.requires_grad_(False)
@@ -83,7 +85,9 @@ class VLMFeatures(FeatureProvider):
         texts, images = [], []
         for i, instruction in enumerate(batch["instruction"]):
             views = [batch[IMAGE_PREFIX + c][i] for c in self.cameras]
-            marks = "".join(f"{self.vision_start}{self.image_token}{self.vision_end}" for _ in views)
+            marks = "".join(
+                f"{self.vision_start}{self.image_token}{self.vision_end}" for _ in views
+            )
             texts.append(marks + str(instruction))
             images.append([v.permute(1, 2, 0).cpu().numpy() for v in views])
         return texts, images if self.cameras else None
@@ -97,7 +101,9 @@ class VLMFeatures(FeatureProvider):
         embeds = self.vlm.get_input_embeddings()(ids)
         if self.queries is not None:
             b, q = len(ids), len(self.queries)
-            ids = torch.cat([ids, torch.full((b, q), self.pad_id, dtype=ids.dtype, device=device)], 1)
+            ids = torch.cat(
+                [ids, torch.full((b, q), self.pad_id, dtype=ids.dtype, device=device)], 1
+            )
             attn = torch.cat([attn, torch.ones(b, q, dtype=attn.dtype, device=device)], 1)
             embeds = torch.cat([embeds, self.queries[None].expand(b, -1, -1).to(embeds.dtype)], 1)
         grid = enc.get("image_grid_thw")

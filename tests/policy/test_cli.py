@@ -1,0 +1,37 @@
+"""`abot train`, `abot eval` and `abot demo` from the command line."""
+
+import json
+
+from abot.cli import main
+
+TINY = ["--set", "size=tiny", "--set", "batch_size=8", "--set", "k_draws=1", "--set",
+        "val_frames=16", "--set", "progress=false"]  # fmt: skip
+
+
+def test_train_then_eval(mw_uniact, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--data", str(mw_uniact), "--out", str(out), *TINY, "--set", "max_steps=2"]
+    assert main(args) == 0
+    assert "step_0000002" in capsys.readouterr().out
+    assert main(["eval", str(out), "--steps", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "dataset raw" in text and "embodiment sawyer_metaworld" in text
+    assert main(["train", "--config", "nope", "--data", str(mw_uniact)]) == 2
+    assert "not a recipe" in capsys.readouterr().err
+    assert main(["train", "--data", str(mw_uniact), "--set", "lr=quick"]) == 2
+    assert main(["eval", str(tmp_path / "none")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_demo_runs_end_to_end_at_toy_scale(tmp_path, capsys):
+    out = tmp_path / "demo"
+    args = ["demo", "--out", str(out), "--episodes", "2", "--eval-episodes", "1", "--tasks",
+            "reach-v3", *TINY, "--set", "max_steps=3", "--set", "workers=0"]  # fmt: skip
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "closed-loop success" in text and "reach-v3" in text and "validation MAE" in text
+    summary = json.loads((out / "demo_summary.json").read_text())
+    assert summary["closed_loop"]["overall"]["episodes"] == 1
+    assert (out / "loss_curves.png").is_file() and list((out / "sampling").glob("*.png"))
+    assert list((out / "eval" / "videos").glob("*.gif"))
+    assert main(args) == 0  # a rerun reuses every finished stage
