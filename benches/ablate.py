@@ -6,8 +6,7 @@ every N. Results (resumable: finished cells are kept) go to ``OUT/results.jsonl`
 (mean ± std over seeds of the success rate, and validation MAE) to ``OUT/table.md`` and a plot
 to ``OUT/ablation.png``.
 
-    python benches/ablate.py --data runs/demo/data/uniact --out runs/ablate \\
-        --tasks reach-v3 button-press-topdown-v3 drawer-close-v3 --seeds 0 1 2
+    python benches/ablate.py --data runs/demo/data/uniact --out runs/ablate
 """
 
 from __future__ import annotations
@@ -31,11 +30,11 @@ def main() -> None:
     ap.add_argument("--horizons", nargs="*", type=int, default=[16, 30])
     ap.add_argument("--steps", nargs="*", type=int, default=[2, 4, 10])
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
-    ap.add_argument("--tasks", nargs="*", default=["reach-v3", "button-press-topdown-v3",
-                                                   "drawer-close-v3"])  # fmt: skip
-    ap.add_argument("--episodes", type=int, default=4, help="per task and N")
+    ap.add_argument("--tasks", nargs="*", default=["door-open-v3", "drawer-close-v3",
+                                                   "window-close-v3"])  # fmt: skip
+    ap.add_argument("--episodes", type=int, default=3, help="per task and N")
     ap.add_argument("--size", default="tiny")
-    ap.add_argument("--train-steps", type=int, default=600)
+    ap.add_argument("--train-steps", type=int, default=600)  # batch 32
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     out = Path(args.out)

@@ -64,7 +64,8 @@ def main() -> None:
                     m.sample(one, steps=n)
                 sync()
 
-            cells.append(f"{best(call, 20) * 1e3:.2f}")
+            repeat = 3 if size == "base" else 20
+            cells.append(f"{best(call, repeat) * 1e3:.2f}")
         print(f"| {size} | {params / 1e6:.2f} M | " + " | ".join(cells) + " |")
     print()
     print(f"| size | K draws | training samples/s (batch {args.batch}) | step (ms) |")

@@ -91,6 +91,28 @@ def test_3d_fusion_modes_with_a_stand_in_encoder(mode):
     )
 
 
+@pytest.mark.parametrize("fusion", ["cross_attn", "qformer"])
+def test_a_pluggable_3d_encoder_trains_with_the_policy(fusion):
+    from abot.policy.model import AMLPolicy, PolicyConfig
+
+    cfg = PolicyConfig(size="tiny", cameras=("main",), vocabulary=("reach",),
+                       encoder3d="standin3d:build", fusion=fusion)  # fmt: skip
+    policy = AMLPolicy(cfg)
+    assert isinstance(policy.features, Fused3D)
+    batch = _batch()
+    batch["action"] = torch.randn(3, 16, 14)
+    batch["action_mask"] = torch.ones(3, 16, 14, dtype=torch.bool)
+    opt = torch.optim.SGD(policy.parameters(), lr=0.1)
+    # Zero-initialised output, AdaLN gates and fusion gate open one after another.
+    for _ in range(5):
+        opt.zero_grad()
+        policy(batch)["loss"].backward()
+        opt.step()
+    assert policy.features.encoder.proj.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="cannot import"):
+        AMLPolicy(PolicyConfig(size="tiny", encoder3d="nowhere:build"))
+
+
 def test_vlm_adapter_on_a_tiny_qwen3_vl(tmp_path):
     pytest.importorskip("transformers")
     from vlm_fixture import tiny_qwen3_vl

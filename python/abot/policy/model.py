@@ -32,6 +32,10 @@ class PolicyConfig:
     features: str = "embedded"  # or "vlm:<local folder>"
     vlm_layer: str = "last"  # VLM features: "last", "intermediate" or "all"
     action_queries: int = 0  # VLM features: learned queries appended to the prompt
+    # Optional 3D stream: "package.module:function" returning (encoder module, its token width);
+    # the encoder maps a batch to (B, L3, width) tokens (VGGT when a user has it).
+    encoder3d: str = ""
+    fusion: str = "cross_attn"  # "cross_attn", "concat" or "qformer"
     cameras: tuple[str, ...] = ()
     vocabulary: tuple[str, ...] = ()
     state_token: bool = False
@@ -68,16 +72,33 @@ class PolicyConfig:
 
 
 def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
+    base: FeatureProvider
     if cfg.features == "embedded":
-        return EmbeddedFeatures(
+        base = EmbeddedFeatures(
             cfg.cameras, cfg.vocabulary, dim=dim, state_token=cfg.state_token, shift=cfg.shift
         )
-    from abot.policy.vlm import VLMFeatures
+    else:
+        from abot.policy.vlm import VLMFeatures
 
-    return VLMFeatures.from_pretrained(
-        cfg.features.removeprefix("vlm:"), cameras=cfg.cameras, layer=cfg.vlm_layer,
-        action_queries=cfg.action_queries,
-    )  # fmt: skip
+        base = VLMFeatures.from_pretrained(
+            cfg.features.removeprefix("vlm:"), cameras=cfg.cameras, layer=cfg.vlm_layer,
+            action_queries=cfg.action_queries,
+        )  # fmt: skip
+    if not cfg.encoder3d:
+        return base
+    import importlib
+
+    from abot.policy.features import Fused3D
+
+    module, sep, name = cfg.encoder3d.partition(":")
+    try:
+        factory = getattr(importlib.import_module(module), name) if sep else None
+    except (ImportError, AttributeError) as e:
+        raise ValueError(f"encoder3d {cfg.encoder3d!r}: cannot import it ({e})") from None
+    if factory is None:
+        raise ValueError(f"encoder3d {cfg.encoder3d!r}: expected 'package.module:function'")
+    encoder, dim3 = factory()
+    return Fused3D(base, encoder, dim3, mode=cfg.fusion)
 
 
 class AMLPolicy(nn.Module):

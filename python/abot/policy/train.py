@@ -53,6 +53,10 @@ class TrainConfig:
     features: str = "embedded"
     cameras: tuple[str, ...] | None = None  # default: all of the dataset's
     state_token: bool = False
+    vlm_layer: str = "last"
+    action_queries: int = 0
+    encoder3d: str = ""  # "package.module:function" -> (3D encoder, token width)
+    fusion: str = "cross_attn"
     shift: int = 4
     dropout: float = 0.0
     fast_scale: float = 10.0
@@ -92,6 +96,8 @@ class TrainConfig:
             schedule=self.schedule, k_draws=self.k_draws, steps=self.steps, head=self.head,
             features=self.features, cameras=cameras, vocabulary=vocabulary,
             state_token=self.state_token, shift=self.shift, dropout=self.dropout,
+            vlm_layer=self.vlm_layer, action_queries=self.action_queries,
+            encoder3d=self.encoder3d, fusion=self.fusion,
         )  # fmt: skip
 
 
