@@ -32,7 +32,7 @@ $(BUILD): $(DEPS) $(RUST_SRC)
 	maturin develop --release --quiet
 	touch $@
 
-demo: $(BUILD) ## the main job: a Panda joint trajectory to end-effector deltas, checked against Pinocchio
+demo: $(BUILD) ## the main job: record MT10, convert, train the small AML policy, evaluate it (runs/demo/)
 	$(PY) -m abot demo
 
 test: test-rust test-python ## cargo tests of the workspace, then pytest

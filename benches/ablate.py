@@ -49,31 +49,32 @@ def main() -> None:
                        max_steps=args.train_steps, lr=5e-4, min_lr=2e-5, warmup=50, ema=0.99,
                        val_every=10**9, ckpt_every=args.train_steps, progress=False,
                        log_every=50)  # fmt: skip
-    for pred in args.predictions:
-        for h in args.horizons:
-            for seed in args.seeds:
-                todo = [n for n in args.steps if (pred, h, seed, n) not in done]
-                if not todo:
-                    continue
-                run = out / f"{pred}_h{h}_s{seed}"
-                ckpt = train(replace(base, out=str(run), prediction=pred, horizon=h, seed=seed))
-                for n in todo:
-                    s = closed_loop(ckpt, "metaworld", tuple(args.tasks), args.episodes,
-                                    run / f"eval_n{n}", steps=n, seed=seed,
-                                    workers=args.workers, progress=False)  # fmt: skip
-                    mae = validation_mae(ckpt, steps=n)["overall"]
-                    r = {"prediction": pred, "horizon": h, "seed": seed, "steps": n,
-                         "success": s["overall"]["rate"], "episodes": s["overall"]["episodes"],
-                         "mae_pos": mae["mae_pos"], "mae_grip": mae["mae_grip"]}  # fmt: skip
-                    print(json.dumps(r), flush=True)
-                    with results.open("a") as f:
-                        f.write(json.dumps(r) + "\n")
-                    done[pred, h, seed, n] = r
+    # Seeds outermost: a run cut short still holds every variant for the seeds it finished.
+    cells = [(p, h, s) for s in args.seeds for h in args.horizons for p in args.predictions]
+    for pred, h, seed in cells:
+        todo = [n for n in args.steps if (pred, h, seed, n) not in done]
+        if not todo:
+            continue
+        run = out / f"{pred}_h{h}_s{seed}"
+        ckpt = train(replace(base, out=str(run), prediction=pred, horizon=h, seed=seed))
+        for n in todo:
+            s = closed_loop(ckpt, "metaworld", tuple(args.tasks), args.episodes,
+                            run / f"eval_n{n}", steps=n, seed=seed, workers=args.workers,
+                            progress=False)  # fmt: skip
+            mae = validation_mae(ckpt, steps=n)["overall"]
+            r = {"prediction": pred, "horizon": h, "seed": seed, "steps": n,
+                 "success": s["overall"]["rate"], "episodes": s["overall"]["episodes"],
+                 "mae_pos": mae["mae_pos"], "mae_grip": mae["mae_grip"]}  # fmt: skip
+            print(json.dumps(r), flush=True)
+            with results.open("a") as f:
+                f.write(json.dumps(r) + "\n")
+            done[pred, h, seed, n] = r
     write_table(list(done.values()), out)
 
 
 def write_table(rows: list[dict], out: Path) -> None:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -111,6 +112,7 @@ def write_table(rows: list[dict], out: Path) -> None:
         ax.set(xscale="log", xticks=ns, xticklabels=[str(n) for n in ns], ylim=(0, 1),
                xlabel="Euler steps N", ylabel="closed-loop success",
                title=f"chunk {h}")  # fmt: skip
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.legend()
     fig.tight_layout()
     fig.savefig(out / "ablation.png", dpi=110)

@@ -273,7 +273,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "demo":
             from abot.demo import run
-
             from abot.sim.metaworld_suite import TRAIN_TASKS
 
             tasks = tuple(args.tasks or TRAIN_TASKS)

@@ -99,8 +99,8 @@ def run(
     if not (uni / "meta" / "abot_stats.json").is_file():
         src = parse_source(f"metaworld:{raw}")
         keys = {f"observation.images.{c}": name for c, name in CAMERAS.items()}
-        src = replace(src, cameras=keys,
-                      exclude_cameras=tuple(c for c in src.exclude_cameras if c not in keys))  # fmt: skip
+        kept = tuple(c for c in src.exclude_cameras if c not in keys)
+        src = replace(src, cameras=keys, exclude_cameras=kept)
         convert([src], uni, workers=workers)
     else:
         print(f"{uni} is complete; kept")
