@@ -14,6 +14,7 @@ A :class:`FeatureProvider` turns a batch (the loader's keys: ``observation.image
 
 from __future__ import annotations
 
+import abc
 import re
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -32,13 +33,14 @@ def words(text: str) -> list[str]:
     return _WORD.findall(text.lower())
 
 
-class FeatureProvider(nn.Module):
+class FeatureProvider(nn.Module, abc.ABC):
     """Condition tokens of a batch; subclasses set ``dim`` and implement ``forward``."""
 
     dim: int
 
+    @abc.abstractmethod
     def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
-        raise NotImplementedError
+        """(B, L, dim) tokens and the (B, L) mask, True where a token is real."""
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:

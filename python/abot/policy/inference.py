@@ -152,7 +152,6 @@ class TrainedPolicy:
         u = np.asarray(
             codec.unnormalize(y, self.action_stats, mode=self.mode, mask=self.mask), np.float64
         )
-        u[:, ~self.mask] = 0.0
         return u
 
     def predict(self, observation: dict[str, Any]) -> np.ndarray:

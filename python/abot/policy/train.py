@@ -29,6 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from abot.data.loader import _to_torch
+from abot.policy.features import vocabulary
 from abot.policy.model import AMLPolicy, PolicyConfig
 
 CHECKPOINTS = "checkpoints"
@@ -218,13 +220,7 @@ class Data:
         self.image_size = max(
             (first["observation.images." + c].shape[-1] for c in self.cameras), default=0
         )
-        self.vocabulary = tuple(sorted({w for t in self.ds.tasks.values() for w in _words(t)}))
-
-
-def _words(text: str) -> list[str]:
-    from abot.policy.features import words
-
-    return words(text)
+        self.vocabulary = tuple(vocabulary(list(self.ds.tasks.values())))
 
 
 def _fast_tokenizer(cfg: TrainConfig, data: Data, out: Path) -> tuple[Any, int]:
@@ -335,7 +331,7 @@ def validate_fast(
     failures, errs = 0, []
     for i in range(0, len(data.val_frames), cfg.batch_size):
         batch = data.ds.get_batch(data.val_frames[i : i + cfg.batch_size])
-        tb = {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+        tb = _to_torch(batch)
         actions, valid = decode_tokens(tokenizer, model.sample_tokens(tb), cfg.horizon)
         failures += int((~valid).sum())
         d = batch["dataset_id"]
@@ -366,7 +362,7 @@ def validate(
     for i in range(0, len(data.val_frames), cfg.batch_size):
         idx = data.val_frames[i : i + cfg.batch_size]
         batch = data.ds.get_batch(idx)
-        tb = {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
+        tb = _to_torch(batch)
         pred = model.sample(tb, steps=cfg.steps, generator=gen).float().cpu().numpy()
         d = batch["dataset_id"]
         p_u = data.ds.unnormalize_actions(pred, d)
