@@ -95,13 +95,21 @@ class ReferenceFast:
             action_dim=d,
         )
 
-    def encode(self, chunks: np.ndarray) -> list[list[int]]:
+    def _texts(self, chunks: np.ndarray) -> list[str]:
         chunks = np.asarray(chunks, dtype=np.float64)
         if chunks.ndim == 2:
             chunks = chunks[None]
         coeffs = _coefficients(chunks, self.scale).reshape(len(chunks), -1)
-        texts = [_to_text(np.maximum(row - self.min_token, 0)) for row in coeffs]
-        return [e.ids for e in self.tokenizer.encode_batch(texts)]
+        return [_to_text(np.maximum(row - self.min_token, 0)) for row in coeffs]
+
+    def encode(self, chunks: np.ndarray) -> list[list[int]]:
+        """Batched through ``encode_batch`` (parallel Rust inside ``tokenizers``)."""
+        return [e.ids for e in self.tokenizer.encode_batch(self._texts(chunks))]
+
+    def encode_per_chunk(self, chunks: np.ndarray) -> list[list[int]]:
+        """One tokenizer call per chunk, as the reference processor's ``__call__`` loops (it
+        goes through transformers' wrapper, which only adds time to this)."""
+        return [self.tokenizer.encode(text).ids for text in self._texts(chunks)]
 
     def decode(
         self, tokens: Sequence[Sequence[int]], time_horizon: int, action_dim: int

@@ -73,8 +73,7 @@ def test_encode_and_decode_match_reference(fitted):
 
 def has_tie(x: np.ndarray, scale: float) -> np.ndarray:
     """Per chunk: does some scaled DCT coefficient sit within 1e-9 of a half-integer? There
-    round-half-to-even depends on the last bit, which scipy's FFT and our sum may not share
-    (see test_exact_ties_are_the_only_difference)."""
+    round-half-to-even depends on the last bit of scipy's FFT, which ours reproduces."""
     frac = np.abs(dct(x, axis=1, norm="ortho") * scale) % 1.0
     return (np.abs(frac - 0.5) < 1e-9).any(axis=(1, 2))
 
@@ -91,13 +90,12 @@ def test_unseen_chunks_match_reference(fitted):
     for i in np.flatnonzero(~spelled):
         with pytest.raises(abot_core.AbotError, match=r"chunk 0: rounded coefficient .* never saw"):
             ours.encode(fresh[i])
-    keep = spelled & ~has_tie(fresh, ours.scale)
-    assert keep.mean() > 0.6
-    ids = ours.encode(fresh[keep])
-    assert ids == [r for r, k in zip(ref_ids, keep, strict=True) if k]
+    # Ties included: a ±0.9 gripper puts coefficients exactly on half-integers at T = 16.
+    if t == 16:
+        assert has_tie(fresh[spelled], ours.scale).mean() > 0.1
+    ids = ours.encode(fresh[spelled])
+    assert ids == [r for r, k in zip(ref_ids, spelled, strict=True) if k]
     np.testing.assert_allclose(ours.decode(ids, t, d), ref.decode(ids, t, d)[0], rtol=0, atol=1e-12)
-    # Chunks with ties may differ (a known deviation, see test_exact_ties_are_the_only_difference):
-    # at T = 16 with a ±0.9 gripper about a quarter of the chunks have one.
 
 
 def test_one_chunk_and_float32(fitted):
@@ -136,23 +134,47 @@ def test_other_scales_match_reference(scale: float, tmp_path: Path):
     ).read_text()
 
 
-@pytest.mark.parametrize(("t", "scale"), [(16, 5.0), (16, 10.0), (64, 10.0), (50, 5.0)])
-def test_exact_ties_are_the_only_difference(t: int, scale: float):
-    """Known deviation: step-like dims (a 0/1 gripper, constant 0.5) put some scaled DCT
-    coefficients exactly on a half-integer. scipy's FFT lands a bit above or below, ours
-    elsewhere, and round-half-to-even can then differ by one step. Checked: every differing
-    coefficient is such a tie; X₀ (scipy's scaling reproduced) never differs for these data."""
-    x = synthetic_chunks(400, t, 8, seed=t)
-    x[..., 5] = (x[..., -1] + 1) / 2  # a 0/1 gripper
+def tie_prone(n: int, t: int, seed: int) -> np.ndarray:
+    """Chunks with step-like dims (a 0/1 gripper, a constant 0.5, a ±1 gripper) whose scaled
+    DCT coefficients often fall exactly on half-integers."""
+    x = synthetic_chunks(n, t, 8, seed=seed)
+    x[..., 5] = (x[..., -1] + 1) / 2
     x[..., 6] = 0.5
-    ours = FastTokenizer.fit(x, scale=scale)
-    y = ours.decode(ours.encode(x), t, 8)
-    mine = np.around(dct(y, axis=1, norm="ortho") * scale)  # recovers our integer coefficients
-    exact = dct(x, axis=1, norm="ortho") * scale
-    differ = mine != np.around(exact)
-    assert not differ[:, 0].any()
-    np.testing.assert_allclose(np.abs(exact[differ] % 1.0), 0.5, atol=1e-12)
-    assert differ.mean() < 0.01
+    return x
+
+
+@pytest.mark.parametrize("scale", [5.0, 10.0])
+def test_coefficients_are_scipys_to_the_last_bit(scale: float):
+    """Our DCT is scipy's algorithm operation for operation, so every rounded coefficient,
+    exact ties included, equals numpy's around(scipy dct · scale): checked for every T up to
+    64 and some longer ones on tie-prone data (the test fails if the data had no ties)."""
+    ties = 0
+    for t in [*range(1, 65), 80, 100, 128, 150, 190]:
+        x = tie_prone(60, t, seed=t)
+        exact = dct(x, axis=1, norm="ortho") * scale
+        ties += int((np.abs(np.abs(exact % 1.0) - 0.5) < 1e-9).sum())
+        ours = FastTokenizer.fit(x, scale=scale)
+        y = ours.decode(ours.encode(x), t, 8)
+        mine = np.around(dct(y, axis=1, norm="ortho") * scale)  # recovers our integers
+        np.testing.assert_array_equal(mine, np.around(exact), err_msg=f"T = {t}")
+    assert ties > 50
+
+
+def test_ties_give_the_references_ids():
+    for t in (16, 64):
+        x = tie_prone(300, t, seed=3)
+        assert has_tie(x, 10.0).mean() > 0.1
+        ref, ours = ReferenceFast.fit(x), FastTokenizer.fit(x)
+        assert ours.encode(x) == ref.encode(x)
+
+
+def test_bluestein_lengths_still_round_trip():
+    """T = 191 is the first length where pocketfft uses Bluestein's algorithm, which ours does
+    not reproduce; a cosine sum stands in (equal to scipy's except possibly at exact ties)."""
+    x = synthetic_chunks(40, 191, 3, seed=1)
+    ours = FastTokenizer.fit(x)
+    y = ours.decode(ours.encode(x), 191, 3)
+    assert np.abs(dct(y, axis=1, norm="ortho") - dct(x, axis=1, norm="ortho")).max() <= 0.05 + 1e-12
 
 
 def test_files_load_across(fitted, tmp_path: Path):
@@ -323,6 +345,9 @@ def test_bad_tokens():
         tok.decode([3], 10, 7)  # type: ignore[list-item]
     with pytest.raises(TypeError, match=r"tokens\[0\]\[1\] must be an int, got float"):
         tok.decode([[1, 2.5]], 10, 7)  # type: ignore[list-item]
+    for strict in (True, False):
+        with pytest.raises(TypeError, match=r"tokens\[0\]\[2\] must be an int token id, got bool"):
+            tok.decode([[1, 2, True]], 10, 7, strict=strict)
     with pytest.raises(ValueError, match="time_horizon: must be at least 1, got 0"):
         tok.decode([[1]], 0, 7)
     with pytest.raises(ValueError, match="action_dim: must be at least 1, got -2"):

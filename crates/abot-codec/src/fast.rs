@@ -9,15 +9,15 @@
 //!
 //! Chunks are flat row-major `(N, T, D)` slices (the dimension index varies fastest).
 
+use crate::bpe::{self, byte_level_chars, Encoder, Scratch};
 use crate::error::{CodecError, Result};
 use rayon::prelude::*;
 use serde_json::{Map, Value};
-use std::collections::HashSet;
 use std::fmt;
 use std::path::Path;
 use tokenizers::decoders::DecoderWrapper;
-use tokenizers::models::bpe::{BpeTrainer, BPE};
-use tokenizers::models::{ModelWrapper, TrainerWrapper};
+use tokenizers::models::bpe::BPE;
+use tokenizers::models::ModelWrapper;
 use tokenizers::pre_tokenizers::byte_level::ByteLevel;
 use tokenizers::pre_tokenizers::PreTokenizerWrapper;
 use tokenizers::Tokenizer;
@@ -42,39 +42,19 @@ const MAX_TOKEN_LENGTH: usize = 10_000;
 /// spreading a handful over the pool costs more than it saves.
 const PAR_MIN_CHUNKS: usize = 32;
 
-/// Call in a forked child, after `abot_kinematics::parallel::after_fork_in_child`: the
-/// `tokenizers` crate keeps its own pool switch, which BPE training follows.
-pub fn after_fork_in_child() {
-    if tokenizers::parallelism::has_parallelism_been_used() {
-        abot_kinematics::parallel::set_parallelism(false);
-    }
-    if !abot_kinematics::parallel::parallelism() {
-        tokenizers::parallelism::set_parallelism(false);
-    }
-}
-
-/// `abot_kinematics::parallel` holds the process-wide switch (and `RAYON_NUM_THREADS` sizes the
-/// pool); the `tokenizers` crate has its own switch, which BPE training follows, so it is kept
-/// in step here. `TOKENIZERS_PARALLELISM=false` is still honoured.
-fn sync_tokenizers_parallelism() {
-    let env_allows = std::env::var(tokenizers::parallelism::ENV_VARIABLE).map_or(true, |v| {
-        !matches!(
-            v.to_ascii_lowercase().as_str(),
-            "" | "off" | "false" | "f" | "no" | "n" | "0"
-        )
-    });
-    tokenizers::parallelism::set_parallelism(
-        env_allows && abot_kinematics::parallel::parallelism(),
-    );
-}
-
 /// `f(i)` for every chunk index, in order; in parallel for large batches.
 fn map_chunks<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    map_chunks_with(n, |(): &mut (), i| f(i))
+}
+
+/// [`map_chunks`] with scratch buffers `S` reused across the chunks one thread handles.
+fn map_chunks_with<S: Default, T: Send>(n: usize, f: impl Fn(&mut S, usize) -> T + Sync) -> Vec<T> {
     if n >= PAR_MIN_CHUNKS && abot_kinematics::parallel::parallelism() {
         abot_kinematics::parallel::note_pool_used();
-        (0..n).into_par_iter().map(&f).collect()
+        (0..n).into_par_iter().map_init(S::default, &f).collect()
     } else {
-        (0..n).map(f).collect()
+        let mut scratch = S::default();
+        (0..n).map(|i| f(&mut scratch, i)).collect()
     }
 }
 
@@ -83,22 +63,20 @@ fn first_error<T>(results: Vec<Result<T>>) -> Result<Vec<T>> {
     results.into_iter().collect()
 }
 
-/// The orthonormal DCT of length `n`: a plain f64 cosine matrix `cos[k·n + i] = cos(π k (2i + 1)
-/// / 2n)` and scipy's normalisation.
+/// The orthonormal DCT of length `n`.
 ///
-/// The forward scaling follows scipy (pocketfft) operation for operation: every coefficient is
-/// multiplied by √(2/n) after the sum, and X₀ once more by √2·½. With those two roundings X₀ is
-/// bit-identical to scipy's whenever the plain sum is exact, which matters because step-like
-/// dims (grippers at exactly ±1, constants) put X₀·scale exactly on a half-integer when n is a
-/// power of 4, and a last-bit difference there flips round-half-to-even. Folding √(1/n) into
-/// the matrix instead (the textbook form) disagrees with scipy on such ties. For k > 0 the sum
-/// itself differs from scipy's FFT in the last bit, which matters only at exact ties
-/// (tests/test_fast.py measures where).
+/// Forward: scipy's own algorithm (pocketfft's FFT-based DCT-II, reproduced operation for
+/// operation in [`crate::dct`]), so the coefficients are scipy's to the last bit and
+/// round-half-to-even decides exact ties (common: a 0/1 gripper at T = 16 puts coefficients on
+/// half-integers) as the reference does. For the lengths where pocketfft switches to Bluestein's
+/// algorithm (191, 199, 211, …: prime factors above ~50) a plain f64 cosine sum stands in; it
+/// agrees with scipy except possibly on exact ties. Inverse: the same cosine matrix.
 struct Dct {
     n: usize,
     cos: Vec<f64>,
     /// √(2/n), scipy's orthonormal factor for every k (X₀ additionally gets √2·½).
     ortho: f64,
+    exact: Option<crate::dct::Dct2>,
 }
 
 impl Dct {
@@ -116,11 +94,17 @@ impl Dct {
             n,
             cos,
             ortho: (2.0 / n as f64).sqrt(),
+            exact: crate::dct::Dct2::new(n),
         }
     }
 
     /// `out (T, D) = DCT-II of x (T, D)` along T.
     fn forward(&self, x: &[f64], d: usize, out: &mut [f64]) {
+        if let Some(exact) = &self.exact {
+            exact.forward(x, d, out);
+            return;
+        }
+        // scipy's scaling order: √(2/n) after the sum, X₀ once more by √2·½.
         out.fill(0.0);
         for k in 0..self.n {
             let row = &mut out[k * d..(k + 1) * d];
@@ -139,39 +123,25 @@ impl Dct {
         }
     }
 
-    /// `out (T, D) = DCT-III (the inverse) of c (T, D)` along T.
+    /// `out (T, D) = DCT-III (the inverse) of c (T, D)` along T. Quantised chunks are mostly
+    /// zero coefficients, so only the non-zero ones are spread over time.
     fn inverse(&self, c: &[f64], d: usize, out: &mut [f64]) {
         let s0 = (1.0 / self.n as f64).sqrt();
         out.fill(0.0);
-        for i in 0..self.n {
-            let row = &mut out[i * d..(i + 1) * d];
-            for k in 0..self.n {
-                let w = self.cos[k * self.n + i] * if k == 0 { s0 } else { self.ortho };
-                for (o, &v) in row.iter_mut().zip(&c[k * d..(k + 1) * d]) {
-                    *o += w * v;
+        for k in 0..self.n {
+            let w = if k == 0 { s0 } else { self.ortho };
+            let basis = &self.cos[k * self.n..(k + 1) * self.n];
+            for (j, &v) in c[k * d..(k + 1) * d].iter().enumerate() {
+                if v == 0.0 {
+                    continue;
+                }
+                let v = w * v;
+                for (o, &b) in out[j..].iter_mut().step_by(d).zip(basis) {
+                    *o += b * v;
                 }
             }
         }
     }
-}
-
-/// GPT-2's byte ↔ character table, which the ByteLevel pre-tokenizer and decoder use: printable
-/// bytes stand for themselves, the others are shifted to U+0100 and up.
-fn byte_level_chars() -> [char; 256] {
-    let mut table = ['\0'; 256];
-    let mut shifted = 0u32;
-    for b in 0..=255u8 {
-        let keeps = matches!(b, b'!'..=b'~' | 0xA1..=0xAC | 0xAE..=0xFF);
-        let cp = if keeps {
-            u32::from(b)
-        } else {
-            shifted += 1;
-            255 + shifted
-        };
-        // Every value is below U+0144, far from the surrogates.
-        table[usize::from(b)] = char::from_u32(cp).unwrap_or('\0');
-    }
-    table
 }
 
 /// What the ByteLevel decoder makes of each vocabulary entry: a token whose characters are all
@@ -197,9 +167,9 @@ fn piece_table(bpe: &Tokenizer) -> Vec<Option<Box<[u8]>>> {
     table
 }
 
-/// The untrained tokenizer of the reference (`ByteLevelBPETokenizer()` in `tokenizers`).
-fn byte_level_bpe() -> Tokenizer {
-    let mut tok = Tokenizer::new(BPE::default());
+/// The reference's tokenizer (`ByteLevelBPETokenizer` in `tokenizers`) around a BPE model.
+fn byte_level_bpe(model: BPE) -> Tokenizer {
+    let mut tok = Tokenizer::new(model);
     tok.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
     tok.with_decoder(Some(ByteLevel::default()));
     // ByteLevelBPETokenizer's post-processor keeps offsets untrimmed; ids do not depend on it,
@@ -256,6 +226,7 @@ pub struct FastTokenizer {
     time_horizon: Option<usize>,
     action_dim: Option<usize>,
     bpe: Tokenizer,
+    encoder: Encoder,
     pieces: Vec<Option<Box<[u8]>>>,
 }
 
@@ -321,33 +292,37 @@ impl FastTokenizer {
         }
         // range ≤ vocab_size ≤ MAX_VOCAB_SIZE keeps every code point below the surrogates.
         let texts = first_error(map_chunks(n, |i| {
-            text(&coeffs[i], lo).map_err(|(j, v)| bad_code_point(i, j, d, v))
+            code_points(&coeffs[i], lo).map_err(|(j, v)| bad_code_point(i, j, d, v))
         }))?;
-        let alphabet: HashSet<char> = (0..=range as u32).filter_map(char::from_u32).collect();
-        let trainer = BpeTrainer::builder()
-            .vocab_size(vocab_size)
-            .min_frequency(2)
-            .show_progress(false)
-            .special_tokens(vec![])
-            .initial_alphabet(alphabet)
-            .max_token_length(Some(MAX_TOKEN_LENGTH))
-            .build();
-        let mut trainer = TrainerWrapper::BpeTrainer(trainer);
-        let mut bpe = byte_level_bpe();
-        sync_tokenizers_parallelism();
-        bpe.train(&mut trainer, texts.iter())
-            .map_err(|e| CodecError::Value {
-                arg: "chunks",
-                message: format!("BPE training failed: {e}"),
-            })?;
+        let trained = bpe::train(
+            texts.iter().map(Vec::as_slice),
+            range as u32 + 1,
+            vocab_size,
+            2,
+            MAX_TOKEN_LENGTH,
+        );
+        let bpe = trained_tokenizer(&trained)?;
+        Self::with_bpe(scale, vocab_size, lo, Some(t), Some(d), bpe)
+    }
+
+    fn with_bpe(
+        scale: f64,
+        vocab_size: usize,
+        min_token: i64,
+        time_horizon: Option<usize>,
+        action_dim: Option<usize>,
+        bpe: Tokenizer,
+    ) -> Result<Self> {
+        let encoder = encoder_of(&bpe)?;
         let pieces = piece_table(&bpe);
         Ok(Self {
             scale,
             vocab_size,
-            min_token: lo,
-            time_horizon: Some(t),
-            action_dim: Some(d),
+            min_token,
+            time_horizon,
+            action_dim,
             bpe,
+            encoder,
             pieces,
         })
     }
@@ -367,25 +342,14 @@ impl FastTokenizer {
         let (t, d) = (time_horizon, action_dim);
         let n = check_dims("chunks", chunks.len(), t, d)?;
         let dct = Dct::new(t);
-        first_error(map_chunks(n, |i| {
+        first_error(map_chunks_with(n, |scratch: &mut Scratch, i| {
             let coeffs = quantised(&dct, &chunks[i * t * d..(i + 1) * t * d], i, d, self.scale)?;
-            let text =
-                text(&coeffs, self.min_token).map_err(|(j, v)| bad_code_point(i, j, d, v))?;
-            let enc = self
-                .bpe
-                .encode_fast(text.as_str(), true)
-                .map_err(|e| CodecError::Value {
-                    arg: "chunks",
-                    message: format!("chunk {i}: BPE encoding failed: {e}"),
-                })?;
-            let ids = enc.get_ids().to_vec();
-            let spelled: usize = ids
-                .iter()
-                .map(|&id| self.piece(i64::from(id)).map_or(0, <[u8]>::len))
-                .sum();
-            if spelled != text.len() {
-                return Err(self.unspellable(i, d, &coeffs));
-            }
+            let cps = code_points(&coeffs, self.min_token)
+                .map_err(|(j, v)| bad_code_point(i, j, d, v))?;
+            let mut ids = Vec::with_capacity(cps.len() / 2);
+            self.encoder
+                .encode(&cps, scratch, &mut ids)
+                .map_err(|bpe::Unspellable| self.unspellable(i, d, &coeffs))?;
             Ok(ids)
         }))
     }
@@ -515,8 +479,9 @@ impl FastTokenizer {
         let chars = byte_level_chars();
         let vocab = self.bpe.get_vocab(false);
         let known = |b: &u8| vocab.contains_key(chars[usize::from(*b)].encode_utf8(&mut [0; 4]));
-        let first = text(coeffs, self.min_token).ok().and_then(|s| {
-            s.chars().enumerate().find_map(|(j, ch)| {
+        let first = code_points(coeffs, self.min_token).ok().and_then(|cps| {
+            cps.iter().enumerate().find_map(|(j, &cp)| {
+                let ch = char::from_u32(cp)?;
                 let mut buf = [0; 4];
                 let bytes = ch.encode_utf8(&mut buf).as_bytes();
                 (!bytes.iter().all(known)).then_some((j, ch))
@@ -688,17 +653,8 @@ impl FastTokenizer {
             }
         };
         let (time_horizon, action_dim) = (dim("time_horizon")?, dim("action_dim")?);
-
-        let pieces = piece_table(&bpe);
-        Ok(Self {
-            scale,
-            vocab_size,
-            min_token,
-            time_horizon,
-            action_dim,
-            bpe,
-            pieces,
-        })
+        Self::with_bpe(scale, vocab_size, min_token, time_horizon, action_dim, bpe)
+            .map_err(|e| field_err(e.to_string()))
     }
 
     /// tokenizer.json as the reference writes it (pretty-printed).
@@ -823,6 +779,20 @@ fn check_byte_level(bpe: &Tokenizer) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// numpy's `around`: to the nearest integer, ties to even. `f64::round_ties_even` is a libm
+/// call on baseline x86-64 (no SSE4.1 `roundsd`), ten times slower than this: below 2⁵² adding
+/// and removing 2⁵² rounds in the FPU's default mode, which is ties-to-even; above it every
+/// f64 is already an integer. NaN stays NaN.
+fn round_half_even(v: f64) -> f64 {
+    const BIG: f64 = 4_503_599_627_370_496.0; // 2^52
+    let a = v.abs();
+    if a < BIG {
+        ((a + BIG) - BIG).copysign(v)
+    } else {
+        v
+    }
+}
+
 /// Rounded scaled DCT coefficients (T·D) of one chunk, checking every value first.
 fn quantised(dct: &Dct, x: &[f64], chunk: usize, d: usize, scale: f64) -> Result<Vec<i64>> {
     if let Some(j) = x.iter().position(|v| !v.is_finite()) {
@@ -838,41 +808,100 @@ fn quantised(dct: &Dct, x: &[f64], chunk: usize, d: usize, scale: f64) -> Result
     }
     let mut c = vec![0.0; x.len()];
     dct.forward(x, d, &mut c);
-    c.iter()
+    let rounded: Vec<f64> = c.iter().map(|&v| round_half_even(v * scale)).collect();
+    // NaN too: huge finite inputs can overflow inside the FFT to inf − inf.
+    // ±2^53: exact in f64 and in i64, and far beyond any code point.
+    if let Some(j) = rounded
+        .iter()
+        .position(|r| r.is_nan() || r.abs() > 9_007_199_254_740_992.0)
+    {
+        return Err(CodecError::Value {
+            arg: "chunks",
+            message: format!(
+                "chunk {chunk}: DCT coefficient ({}, {}) times scale is {}, too large to \
+                 tokenize; are the actions normalised?",
+                j / d,
+                j % d,
+                rounded[j]
+            ),
+        });
+    }
+    Ok(rounded.iter().map(|&r| r as i64).collect())
+}
+
+/// The code points of the reference's text of one chunk: `max(v − min_token, 0)`. On failure
+/// the flat index and value of the first coefficient that is no Unicode scalar.
+fn code_points(coeffs: &[i64], min_token: i64) -> std::result::Result<Vec<u32>, (usize, i64)> {
+    coeffs
+        .iter()
         .enumerate()
         .map(|(j, &v)| {
-            let r = (v * scale).round_ties_even();
-            // ±2^53: exact in f64 and in i64, and far beyond any code point.
-            if r.abs() <= 9_007_199_254_740_992.0 {
-                Ok(r as i64)
-            } else {
-                Err(CodecError::Value {
-                    arg: "chunks",
-                    message: format!(
-                        "chunk {chunk}: DCT coefficient ({}, {}) times scale is {r}, too large to \
-                         tokenize; are the actions normalised?",
-                        j / d,
-                        j % d
-                    ),
-                })
-            }
+            let cp = v.saturating_sub(min_token).max(0);
+            u32::try_from(cp)
+                .ok()
+                .filter(|&c| char::from_u32(c).is_some())
+                .ok_or((j, v))
         })
         .collect()
 }
 
-/// The reference's text of one chunk: `max(v − min_token, 0)` as code points. On failure the
-/// flat index and value of the first coefficient that is no Unicode scalar.
-fn text(coeffs: &[i64], min_token: i64) -> std::result::Result<String, (usize, i64)> {
-    let mut s = String::with_capacity(coeffs.len() * 2);
-    for (j, &v) in coeffs.iter().enumerate() {
-        let cp = v.saturating_sub(min_token).max(0);
-        let ch = u32::try_from(cp)
-            .ok()
-            .and_then(char::from_u32)
-            .ok_or((j, v))?;
-        s.push(ch);
-    }
-    Ok(s)
+/// The tokenizer.json model of a BPE trained here, read back by `tokenizers` so that it is
+/// saved exactly as the crate saves its own (a pair merged twice keeps its later rank).
+fn trained_tokenizer(trained: &bpe::Trained) -> Result<Tokenizer> {
+    let vocab: Map<String, Value> = trained
+        .vocab
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (t.clone(), Value::from(i)))
+        .collect();
+    let merges: Vec<Value> = trained
+        .merges
+        .iter()
+        .map(|&(a, b)| {
+            Value::from(vec![
+                trained.vocab[a as usize].clone(),
+                trained.vocab[b as usize].clone(),
+            ])
+        })
+        .collect();
+    let model = serde_json::json!({
+        "type": "BPE", "dropout": null, "unk_token": null, "continuing_subword_prefix": null,
+        "end_of_word_suffix": null, "fuse_unk": false, "byte_fallback": false,
+        "ignore_merges": false, "vocab": vocab, "merges": merges,
+    });
+    // The crate's deserialiser borrows strings, so it reads text, not a Value.
+    let model: BPE = serde_json::from_str(&model.to_string()).map_err(|e| CodecError::Value {
+        arg: "chunks",
+        message: format!("BPE training produced an invalid model: {e}"),
+    })?;
+    Ok(byte_level_bpe(model))
+}
+
+/// Our encoder for a BPE read by `tokenizers`: its vocabulary, its merges in rank order (from
+/// the crate's own serialisation, whichever merges format the file used) and `ignore_merges`.
+fn encoder_of(bpe: &Tokenizer) -> Result<Encoder> {
+    let bad = |message: String| CodecError::Value {
+        arg: "tokenizer",
+        message,
+    };
+    let model = serde_json::to_value(bpe.get_model()).map_err(|e| bad(e.to_string()))?;
+    let merges = model
+        .get("merges")
+        .and_then(Value::as_array)
+        .ok_or_else(|| bad("the BPE model has no merges list".into()))?
+        .iter()
+        .map(|m| match m {
+            Value::Array(p) if p.len() == 2 => {
+                Some((p[0].as_str()?.to_owned(), p[1].as_str()?.to_owned()))
+            }
+            Value::String(s) => s.split_once(' ').map(|(a, b)| (a.to_owned(), b.to_owned())),
+            _ => None,
+        })
+        .collect::<Option<Vec<_>>>()
+        .ok_or_else(|| bad("a merge is not a pair of tokens".into()))?;
+    let ignore = model.get("ignore_merges").and_then(Value::as_bool) == Some(true);
+    let vocab = bpe.get_vocab(false);
+    Encoder::new(&vocab, &merges, ignore).map_err(bad)
 }
 
 fn bad_code_point(chunk: usize, j: usize, d: usize, v: i64) -> CodecError {
@@ -945,7 +974,7 @@ mod tests {
         assert_eq!(t[0], '\u{100}');
         assert_eq!(t[usize::from(b' ')], '\u{120}');
         assert_eq!(t[0xAD], '\u{143}');
-        let distinct: HashSet<char> = t.iter().copied().collect();
+        let distinct: std::collections::HashSet<char> = t.iter().copied().collect();
         assert_eq!(distinct.len(), 256);
     }
 
@@ -985,6 +1014,35 @@ mod tests {
             let len = (lcg(&mut state) % 12) as usize;
             let ids: Vec<u32> = (0..len).map(|_| lcg(&mut state) as u32 % size).collect();
             assert_eq!(lossy(&ids), tok.bpe.decode(&ids, false).unwrap(), "{ids:?}");
+        }
+    }
+
+    #[test]
+    #[allow(clippy::float_cmp)] // exact values are the point
+    fn rounding_is_numpys() {
+        for (v, r) in [
+            (0.5, 0.0),
+            (1.5, 2.0),
+            (2.5, 2.0),
+            (-0.5, -0.0),
+            (-1.5, -2.0),
+            (-2.5, -2.0),
+            (0.499_999_999_999_999_94, 0.0),
+            (4_503_599_627_370_495.5, 4_503_599_627_370_496.0),
+            (1e300, 1e300),
+            (-7.25, -7.0),
+        ] {
+            assert_eq!(round_half_even(v), r, "{v}");
+            assert_eq!(round_half_even(v), v.round_ties_even(), "{v}");
+        }
+        let mut state = 3;
+        for _ in 0..100_000 {
+            let v = (lcg(&mut state) as f64 - 2_147_483_648.0) / 64.0;
+            assert_eq!(
+                round_half_even(v).to_bits(),
+                v.round_ties_even().to_bits(),
+                "{v}"
+            );
         }
     }
 

@@ -1,6 +1,8 @@
 //! Action codec: source action specs, the unified 14-D action space, dual-arm padding,
 //! normalisation statistics and the FAST action tokenizer.
 
+mod bpe;
+mod dct;
 pub mod dual;
 pub mod error;
 pub mod fast;

@@ -6,7 +6,7 @@ use abot_codec::fast::{FastTokenizer as CoreFast, MAX_VOCAB_SIZE};
 use abot_codec::CodecError;
 use numpy::IntoPyArray;
 use pyo3::prelude::*;
-use pyo3::types::{PyBytes, PyInt, PyString};
+use pyo3::types::{PyBool, PyBytes, PyInt, PyString};
 use std::path::PathBuf;
 
 /// `(T, D)` of a chunk batch `(N, T, D)` (or of one chunk `(T, D)` where `single` allows it).
@@ -67,6 +67,13 @@ fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<Vec<Vec<i64>
         let mut ids = Vec::new();
         for (j, item) in items.enumerate() {
             let item = item?;
+            // bool is an int subclass in Python; True as token id 1 is a bug, not an id.
+            if item.is_instance_of::<PyBool>() {
+                return Err(type_error(
+                    "tokens",
+                    format!("tokens[{i}][{j}] must be an int token id, got bool"),
+                ));
+            }
             match item.extract::<i64>() {
                 Ok(v) => ids.push(v),
                 Err(_) if item.is_instance_of::<PyInt>() => {

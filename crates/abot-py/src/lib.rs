@@ -26,7 +26,6 @@ fn get_parallelism() -> bool {
 #[pyfunction]
 fn _after_fork_in_child() {
     abot_kinematics::parallel::after_fork_in_child();
-    abot_codec::fast::after_fork_in_child();
 }
 
 fn submodule(

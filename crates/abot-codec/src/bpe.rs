@@ -1,0 +1,1051 @@
+//! FAST's byte-level BPE — the GPT-2 pre-tokenizer split, encoding and training — giving
+//! exactly what the `tokenizers` crate gives for FAST's configuration (ByteLevel pre-tokenizer
+//! with the GPT-2 regex, a BPE without unk token, dropout, prefixes or byte fallback, the
+//! BpeTrainer with min_frequency 2), only faster: no offsets, no per-token strings, no regex
+//! engine per call, no parallel bookkeeping for sets of a few words. The `tokenizers` crate
+//! still reads and writes tokenizer.json, and the tests compare ids, vocabularies and merges
+//! with it (and, in Python, with the `tokenizers` package).
+
+use std::cmp::{Ordering, Reverse};
+use std::collections::{BinaryHeap, HashMap};
+use std::hash::{BuildHasherDefault, Hasher};
+use std::sync::OnceLock;
+use tokenizers::utils::SysRegex;
+
+/// Multiply-mix hashing: keys are packed id pairs and short byte strings, and the maps are
+/// probed millions of times per fit, where SipHash would dominate.
+#[derive(Default)]
+pub(crate) struct MixHasher(u64);
+
+const MIX: u64 = 0x9E37_79B9_7F4A_7C15;
+
+impl Hasher for MixHasher {
+    fn finish(&self) -> u64 {
+        // hashbrown takes the bucket from the low bits and the tag from the top seven.
+        self.0 ^ (self.0 >> 32)
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        let mut chunks = bytes.chunks_exact(8);
+        for c in &mut chunks {
+            let mut w = [0; 8];
+            w.copy_from_slice(c);
+            self.write_u64(u64::from_le_bytes(w));
+        }
+        let mut w = [0; 8];
+        w[..chunks.remainder().len()].copy_from_slice(chunks.remainder());
+        self.write_u64(u64::from_le_bytes(w) ^ (bytes.len() as u64) << 56);
+    }
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(23) ^ x).wrapping_mul(MIX);
+    }
+    fn write_usize(&mut self, x: usize) {
+        self.write_u64(x as u64);
+    }
+}
+
+type Fast<K, V> = HashMap<K, V, BuildHasherDefault<MixHasher>>;
+
+fn pack(a: u32, b: u32) -> u64 {
+    (u64::from(a) << 32) | u64::from(b)
+}
+
+fn unpack(p: u64) -> (u32, u32) {
+    ((p >> 32) as u32, p as u32)
+}
+
+/// (left, right) → (rank, merged id), open addressing at a load of at most ¼: nearly every
+/// lookup is one multiply and one probe, which matters because every merge step looks up the
+/// pairs it creates before the next step can start.
+#[derive(Clone)]
+struct PairTable {
+    slots: Vec<(u64, u32, u32)>,
+    shift: u32,
+}
+
+impl PairTable {
+    const EMPTY: u64 = u64::MAX;
+
+    fn new(pairs: impl ExactSizeIterator<Item = (u64, (u32, u32))>) -> Self {
+        let size = (pairs.len() * 4).next_power_of_two().max(64);
+        let mut t = Self {
+            slots: vec![(Self::EMPTY, 0, 0); size],
+            shift: 64 - size.trailing_zeros(),
+        };
+        for (key, (rank, new)) in pairs {
+            let mut i = t.slot(key);
+            while t.slots[i].0 != Self::EMPTY {
+                i = (i + 1) & (size - 1);
+            }
+            t.slots[i] = (key, rank, new);
+        }
+        t
+    }
+
+    #[inline]
+    fn slot(&self, key: u64) -> usize {
+        (key.wrapping_mul(MIX) >> self.shift) as usize
+    }
+
+    #[inline]
+    fn get(&self, key: u64) -> Option<(u32, u32)> {
+        let mask = self.slots.len() - 1;
+        let mut i = self.slot(key);
+        loop {
+            let (k, rank, new) = self.slots[i];
+            if k == key {
+                return Some((rank, new));
+            }
+            if k == Self::EMPTY {
+                return None;
+            }
+            i = (i + 1) & mask;
+        }
+    }
+}
+
+/// GPT-2's byte ↔ character table, which the ByteLevel pre-tokenizer and decoder use: printable
+/// bytes stand for themselves, the others are shifted to U+0100 and up.
+pub(crate) fn byte_level_chars() -> [char; 256] {
+    let mut table = ['\0'; 256];
+    let mut shifted = 0u32;
+    for b in 0..=255u8 {
+        let keeps = matches!(b, b'!'..=b'~' | 0xA1..=0xAC | 0xAE..=0xFF);
+        let cp = if keeps {
+            u32::from(b)
+        } else {
+            shifted += 1;
+            255 + shifted
+        };
+        // Every value is below U+0144, far from the surrogates.
+        table[usize::from(b)] = char::from_u32(cp).unwrap_or('\0');
+    }
+    table
+}
+
+/// The character classes of the GPT-2 split: `\p{L}`, `\p{N}`, `\s` and the rest.
+#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+pub(crate) enum Class {
+    Other,
+    Letter,
+    Number,
+    Space,
+}
+
+const CLASSES: [Class; 4] = [Class::Other, Class::Letter, Class::Number, Class::Space];
+
+/// Oniguruma's own Unicode tables (the regex engine `tokenizers` splits with), so the classes
+/// cannot drift from it with a Unicode version.
+fn class_patterns() -> &'static [(Class, SysRegex); 3] {
+    static PATTERNS: OnceLock<[(Class, SysRegex); 3]> = OnceLock::new();
+    PATTERNS.get_or_init(|| {
+        let re = |p: &str| match SysRegex::new(p) {
+            Ok(r) => r,
+            // The three patterns are constants that Oniguruma has always accepted.
+            Err(e) => panic!("oniguruma rejects {p}: {e}"),
+        };
+        [
+            (Class::Letter, re(r"\p{L}+")),
+            (Class::Number, re(r"\p{N}+")),
+            (Class::Space, re(r"\s+")),
+        ]
+    })
+}
+
+/// Classes of the Basic Multilingual Plane, one byte each, found by running the patterns once
+/// over all of it; the astral planes (which a FAST vocabulary cannot spell) ask the engine.
+fn bmp_classes() -> &'static [u8] {
+    static TABLE: OnceLock<Vec<u8>> = OnceLock::new();
+    TABLE.get_or_init(|| {
+        let text: String = (0..0x1_0000u32).filter_map(char::from_u32).collect();
+        let mut table = vec![Class::Other as u8; 0x1_0000];
+        for (class, re) in class_patterns() {
+            for (start, end) in re.find_iter(&text) {
+                for c in text[start..end].chars() {
+                    table[c as usize] = *class as u8;
+                }
+            }
+        }
+        table
+    })
+}
+
+#[inline]
+pub(crate) fn class_of(cp: u32) -> Class {
+    if let Some(&c) = bmp_classes().get(cp as usize) {
+        return CLASSES[usize::from(c)];
+    }
+    astral_class(cp)
+}
+
+#[cold]
+fn astral_class(cp: u32) -> Class {
+    let Some(ch) = char::from_u32(cp) else {
+        return Class::Other;
+    };
+    let s = ch.to_string();
+    class_patterns()
+        .iter()
+        .find(|(_, re)| re.find_iter(&s).next().is_some())
+        .map_or(Class::Other, |(class, _)| *class)
+}
+
+/// The pre-tokens of `cps` under the GPT-2 pattern
+/// `'s|'t|'re|'ve|'m|'ll|'d| ?\p{L}+| ?\p{N}+| ?[^\s\p{L}\p{N}]+|\s+(?!\S)|\s+`, matched
+/// leftmost-first as Oniguruma does, as `(start, end)` ranges that tile `cps`.
+pub(crate) fn split(cps: &[u32], mut word: impl FnMut(usize, usize)) {
+    let n = cps.len();
+    let class = |i: usize| class_of(cps[i]);
+    let run = |mut i: usize, c: Class| {
+        while i < n && class(i) == c {
+            i += 1;
+        }
+        i
+    };
+    let mut p = 0;
+    while p < n {
+        let c = cps[p];
+        let at = |i: usize| cps.get(p + i).copied().unwrap_or(0);
+        // 's 't 'm 'd, then 're 've 'll (ASCII only, case-sensitive).
+        let contraction = match (c, at(1), at(2)) {
+            (0x27, 0x73 | 0x74 | 0x6D | 0x64, _) => 2,
+            (0x27, 0x72 | 0x76, 0x65) | (0x27, 0x6C, 0x6C) => 3,
+            _ => 0,
+        };
+        let end = if contraction > 0 {
+            p + contraction
+        } else {
+            match class(p) {
+                Class::Space => {
+                    // ` ?X+` with X the next character's class, when a space precedes it.
+                    let next = (c == 0x20 && p + 1 < n).then(|| class(p + 1));
+                    if let Some(k @ (Class::Letter | Class::Number | Class::Other)) = next {
+                        run(p + 1, k)
+                    } else {
+                        let q = run(p, Class::Space);
+                        // `\s+(?!\S)` gives the last space to the word that follows.
+                        if q == n || q - p == 1 {
+                            q
+                        } else {
+                            q - 1
+                        }
+                    }
+                }
+                k => run(p, k),
+            }
+        };
+        word(p, end);
+        p = end;
+    }
+}
+
+/// Why a chunk's text cannot be encoded: a byte the vocabulary lacks (the crate would drop it).
+#[derive(Debug)]
+pub(crate) struct Unspellable;
+
+/// Encodes pre-tokens with the merges of a trained BPE, giving what `tokenizers`'
+/// `Word::merge_all` gives: repeatedly the pair of lowest rank, the leftmost among equals.
+#[derive(Clone)]
+pub(crate) struct Encoder {
+    /// Vocabulary id of each byte's byte-level character (`u32::MAX` when absent).
+    byte_ids: [u32; 256],
+    /// (left, right) → (rank, merged id); the rank of a pair listed twice is its last.
+    merges: PairTable,
+    /// (left, right, merged) by rank (`u32::MAX` for ranks a later duplicate took over).
+    by_rank: Vec<(u32, u32, u32)>,
+    /// Every merge that uses a token ranks after every merge that makes it — true of merges
+    /// learned in order, so that one pass over the ranks replaces the heap (see `merge_ranked`).
+    monotone: bool,
+    /// With `ignore_merges`, whole pre-tokens found in the vocabulary (by their bytes).
+    whole: Option<Fast<Box<[u8]>, u32>>,
+}
+
+/// A symbol of the text being merged; `next < 0` ends its word, `len == 0` marks it merged away.
+#[derive(Clone, Copy)]
+struct Sym {
+    c: u32,
+    prev: i32,
+    next: i32,
+    len: u32,
+}
+
+/// Buffers reused across the chunks of a batch.
+#[derive(Default)]
+pub(crate) struct Scratch {
+    bytes: Vec<u8>,
+    syms: Vec<Sym>,
+    heap: BinaryHeap<Reverse<(u32, u32, u32)>>,
+    /// Per rank, the head of its list of positions in `entries` (`u32::MAX`: empty).
+    heads: Vec<u32>,
+    /// (position, next entry) lists, one per rank.
+    entries: Vec<(u32, u32)>,
+    /// Ranks with a non-empty list.
+    pending: Vec<u64>,
+    same: Vec<u32>,
+}
+
+impl Encoder {
+    /// From the vocabulary (token → id) and the merges in rank order, as in tokenizer.json.
+    pub(crate) fn new(
+        vocab: &HashMap<String, u32>,
+        merges: &[(String, String)],
+        ignore_merges: bool,
+    ) -> Result<Self, String> {
+        let chars = byte_level_chars();
+        let mut byte_ids = [u32::MAX; 256];
+        for (b, ch) in chars.iter().enumerate() {
+            if let Some(&id) = vocab.get(&ch.to_string()) {
+                byte_ids[b] = id;
+            }
+        }
+        let mut map = Fast::default();
+        let mut by_rank = vec![(u32::MAX, u32::MAX, u32::MAX); merges.len()];
+        for (rank, (a, b)) in merges.iter().enumerate() {
+            let id = |t: &str| {
+                vocab
+                    .get(t)
+                    .copied()
+                    .ok_or_else(|| format!("merge token {t:?} is not in the vocabulary"))
+            };
+            let (a, b, m) = (id(a)?, id(b)?, id(&format!("{a}{b}"))?);
+            if let Some((old, _)) = map.insert(pack(a, b), (rank as u32, m)) {
+                by_rank[old as usize] = (u32::MAX, u32::MAX, u32::MAX);
+            }
+            by_rank[rank] = (a, b, m);
+        }
+        // The latest rank that makes each token, against the earliest that uses it.
+        let mut made: Fast<u32, u32> = Fast::default();
+        let mut used: Fast<u32, u32> = Fast::default();
+        for (&p, &(rank, m)) in &map {
+            let (a, b) = unpack(p);
+            let e = made.entry(m).or_insert(rank);
+            *e = (*e).max(rank);
+            for t in [a, b] {
+                let e = used.entry(t).or_insert(rank);
+                *e = (*e).min(rank);
+            }
+        }
+        let monotone = made
+            .iter()
+            .all(|(t, &r)| used.get(t).is_none_or(|&u| u > r));
+        let whole = ignore_merges.then(|| {
+            let mut byte_of = HashMap::with_capacity(256);
+            for (b, c) in chars.iter().enumerate() {
+                byte_of.insert(*c, b as u8);
+            }
+            vocab
+                .iter()
+                .filter_map(|(t, &id)| {
+                    let bytes: Option<Vec<u8>> =
+                        t.chars().map(|c| byte_of.get(&c).copied()).collect();
+                    bytes.map(|b| (b.into_boxed_slice(), id))
+                })
+                .collect()
+        });
+        Ok(Self {
+            byte_ids,
+            merges: PairTable::new(map.into_iter()),
+            by_rank,
+            monotone,
+            whole,
+        })
+    }
+
+    /// (rank, merged id) of the pair (a, b), if it merges.
+    #[inline]
+    fn lookup(&self, a: u32, b: u32) -> Option<(u32, u32)> {
+        self.merges.get(pack(a, b))
+    }
+
+    /// Appends the ids of the text `cps` (code points) to `out`.
+    pub(crate) fn encode(
+        &self,
+        cps: &[u32],
+        scratch: &mut Scratch,
+        out: &mut Vec<u32>,
+    ) -> Result<(), Unspellable> {
+        let ranked = self.monotone && self.whole.is_none();
+        let mut ok = true;
+        scratch.syms.clear();
+        split(cps, |s, e| {
+            if !ok {
+                return;
+            }
+            let syms_from = scratch.syms.len();
+            ok = self.push_word(&cps[s..e], scratch).is_ok();
+            if ok && !ranked {
+                self.merge_word(scratch, syms_from, out);
+            }
+        });
+        if !ok {
+            return Err(Unspellable);
+        }
+        if ranked {
+            self.merge_ranked(scratch);
+            out.extend(scratch.syms.iter().filter(|s| s.len != 0).map(|s| s.c));
+        }
+        Ok(())
+    }
+
+    /// Appends a pre-token's bytes as symbols of one word (linked only within it).
+    fn push_word(&self, cps: &[u32], scratch: &mut Scratch) -> Result<(), Unspellable> {
+        let bytes = &mut scratch.bytes;
+        bytes.clear();
+        for &cp in cps {
+            let ch = char::from_u32(cp).ok_or(Unspellable)?;
+            bytes.extend_from_slice(ch.encode_utf8(&mut [0; 4]).as_bytes());
+        }
+        let from = scratch.syms.len() as i32;
+        let last = bytes.len() as i32 - 1;
+        for (i, &b) in bytes.iter().enumerate() {
+            let c = self.byte_ids[usize::from(b)];
+            if c == u32::MAX {
+                return Err(Unspellable);
+            }
+            let i = i as i32;
+            scratch.syms.push(Sym {
+                c,
+                prev: if i == 0 { -1 } else { from + i - 1 },
+                next: if i == last { -1 } else { from + i + 1 },
+                len: 1,
+            });
+        }
+        Ok(())
+    }
+
+    /// All words of a chunk at once, rank by rank. With monotone merges the crate's heap pops
+    /// ranks in increasing order (a merge only creates pairs of later rank), and within one rank
+    /// only a pair of two equal symbols can overlap itself, so only those need their positions
+    /// in order; words never interact, so doing them together changes nothing.
+    fn merge_ranked(&self, scratch: &mut Scratch) {
+        let Scratch {
+            syms,
+            heads,
+            entries,
+            pending,
+            same,
+            ..
+        } = scratch;
+        if heads.len() != self.by_rank.len() {
+            *heads = vec![u32::MAX; self.by_rank.len()];
+            *pending = vec![0; self.by_rank.len().div_ceil(64)];
+        }
+        entries.clear();
+        let push = |rank: u32,
+                    pos: usize,
+                    heads: &mut [u32],
+                    entries: &mut Vec<(u32, u32)>,
+                    pending: &mut [u64]| {
+            let r = rank as usize;
+            entries.push((pos as u32, heads[r]));
+            heads[r] = entries.len() as u32 - 1;
+            pending[r / 64] |= 1 << (r % 64);
+        };
+        for i in 0..syms.len() {
+            if syms[i].next >= 0 {
+                if let Some((rank, _)) = self.lookup(syms[i].c, syms[i + 1].c) {
+                    push(rank, i, heads, entries, pending);
+                }
+            }
+        }
+        let mut word = 0;
+        while word < pending.len() {
+            let bits = pending[word];
+            if bits == 0 {
+                word += 1;
+                continue;
+            }
+            let r = word * 64 + bits.trailing_zeros() as usize;
+            pending[word] &= bits - 1;
+            let (a, b, new) = self.by_rank[r];
+            same.clear();
+            let mut e = std::mem::replace(&mut heads[r], u32::MAX);
+            while e != u32::MAX {
+                same.push(entries[e as usize].0);
+                e = entries[e as usize].1;
+            }
+            if a == b {
+                same.sort_unstable();
+            }
+            for &pos in same.iter() {
+                let pos = pos as usize;
+                let cur = syms[pos];
+                if cur.len == 0 || cur.next < 0 || cur.c != a || syms[cur.next as usize].c != b {
+                    continue;
+                }
+                let right = syms[cur.next as usize];
+                syms[pos] = Sym {
+                    c: new,
+                    prev: cur.prev,
+                    next: right.next,
+                    len: cur.len + right.len,
+                };
+                syms[cur.next as usize].len = 0;
+                if right.next >= 0 {
+                    syms[right.next as usize].prev = pos as i32;
+                }
+                if cur.prev >= 0 {
+                    let p = cur.prev as usize;
+                    if let Some((rank, _)) = self.lookup(syms[p].c, new) {
+                        push(rank, p, heads, entries, pending);
+                    }
+                }
+                if right.next >= 0 {
+                    let n = syms[right.next as usize].c;
+                    if let Some((rank, _)) = self.lookup(new, n) {
+                        push(rank, pos, heads, entries, pending);
+                    }
+                }
+            }
+        }
+    }
+
+    /// One word (the symbols from `from` on) with the crate's heap, for merges that are not
+    /// monotone; its ids are appended to `out` and its symbols dropped.
+    fn merge_word(&self, scratch: &mut Scratch, from: usize, out: &mut Vec<u32>) {
+        let Scratch { syms, heap, .. } = scratch;
+        if let Some(id) = self
+            .whole
+            .as_ref()
+            .and_then(|w| w.get(scratch.bytes.as_slice()))
+        {
+            out.push(*id);
+            syms.truncate(from);
+            return;
+        }
+        // A min-heap on (rank, position), as `tokenizers` keeps it.
+        heap.clear();
+        for i in from..syms.len() - 1 {
+            if let Some((rank, new)) = self.lookup(syms[i].c, syms[i + 1].c) {
+                heap.push(Reverse((rank, i as u32, new)));
+            }
+        }
+        while let Some(Reverse((_, pos, new))) = heap.pop() {
+            let pos = pos as usize;
+            let cur = syms[pos];
+            if cur.len == 0 || cur.next < 0 {
+                continue;
+            }
+            let right = syms[cur.next as usize];
+            // The crate's staleness test: the pair now at `pos` must still merge into `new`.
+            if self.lookup(cur.c, right.c).map(|m| m.1) != Some(new) {
+                continue;
+            }
+            syms[pos] = Sym {
+                c: new,
+                prev: cur.prev,
+                next: right.next,
+                len: cur.len + right.len,
+            };
+            syms[cur.next as usize].len = 0;
+            if right.next >= 0 {
+                syms[right.next as usize].prev = pos as i32;
+            }
+            if cur.prev >= 0 {
+                let p = cur.prev as usize;
+                if let Some((rank, id)) = self.lookup(syms[p].c, new) {
+                    heap.push(Reverse((rank, p as u32, id)));
+                }
+            }
+            if right.next >= 0 {
+                let n = syms[right.next as usize].c;
+                if let Some((rank, id)) = self.lookup(new, n) {
+                    heap.push(Reverse((rank, pos as u32, id)));
+                }
+            }
+        }
+        out.extend(syms[from..].iter().filter(|s| s.len != 0).map(|s| s.c));
+        syms.truncate(from);
+    }
+}
+
+/// A trained BPE: tokens by id, and the merges in the order the trainer made them (a pair can
+/// appear twice; the later one is its rank, as in the crate).
+pub(crate) struct Trained {
+    pub(crate) vocab: Vec<String>,
+    pub(crate) merges: Vec<(u32, u32)>,
+}
+
+/// One entry of the trainer's queue: the crate's `Merge`, with its order (highest count first,
+/// then the smallest pair) and its lazily refreshed counts.
+struct Merge {
+    count: u64,
+    pair: u64,
+    pos: Vec<u32>,
+}
+
+impl PartialEq for Merge {
+    fn eq(&self, other: &Self) -> bool {
+        self.count == other.count && self.pair == other.pair
+    }
+}
+impl Eq for Merge {}
+impl PartialOrd for Merge {
+    fn partial_cmp(&self, other: &Self) -> Option<Ordering> {
+        Some(self.cmp(other))
+    }
+}
+impl Ord for Merge {
+    fn cmp(&self, other: &Self) -> Ordering {
+        // Packing (a, b) as a·2³² + b keeps the crate's lexicographic pair order.
+        self.count
+            .cmp(&other.count)
+            .then_with(|| other.pair.cmp(&self.pair))
+    }
+}
+
+/// Adds `i` to a position list unless it was the last one added (the lists are built word by
+/// word, so this keeps them free of repeats).
+fn add_pos(list: &mut Vec<u32>, i: u32) {
+    if list.last() != Some(&i) {
+        list.push(i);
+    }
+}
+
+/// Trains on `texts` (code points per chunk) exactly as `BpeTrainer` with the ByteLevel
+/// pre-tokenizer: `alphabet` extra characters `0..alphabet` as the initial alphabet, no special
+/// tokens, `min_frequency`, `vocab_size` and `max_token_length` (in characters).
+// One function on purpose: it follows the crate's `do_train` step by step.
+#[allow(clippy::too_many_lines)]
+pub(crate) fn train<'a>(
+    texts: impl Iterator<Item = &'a [u32]>,
+    alphabet: u32,
+    vocab_size: usize,
+    min_frequency: u64,
+    max_token_length: usize,
+) -> Trained {
+    // 1. Count pre-tokens by their bytes, in first-seen order (any order gives the same result;
+    //    this one is reproducible).
+    let mut index: Fast<Vec<u8>, u32> = Fast::default();
+    let mut words_bytes: Vec<Vec<u8>> = Vec::new();
+    let mut counts: Vec<u64> = Vec::new();
+    let mut buf = Vec::new();
+    for cps in texts {
+        split(cps, |s, e| {
+            buf.clear();
+            for &cp in &cps[s..e] {
+                let mut tmp = [0; 4];
+                if let Some(ch) = char::from_u32(cp) {
+                    buf.extend_from_slice(ch.encode_utf8(&mut tmp).as_bytes());
+                }
+            }
+            if let Some(&i) = index.get(buf.as_slice()) {
+                counts[i as usize] += 1;
+            } else {
+                index.insert(buf.clone(), words_bytes.len() as u32);
+                words_bytes.push(buf.clone());
+                counts.push(1);
+            }
+        });
+    }
+    drop(index);
+
+    // 2. The alphabet: every byte-level character seen, and the initial one, by code point.
+    let chars = byte_level_chars();
+    let mut seen = [false; 256];
+    for w in &words_bytes {
+        for &b in w {
+            seen[usize::from(b)] = true;
+        }
+    }
+    let mut alpha: Vec<char> = (0..alphabet).filter_map(char::from_u32).collect();
+    alpha.extend((0..256).filter(|&b| seen[b]).map(|b| chars[b]));
+    alpha.sort_unstable();
+    alpha.dedup();
+    let mut vocab: Vec<String> = alpha.iter().map(char::to_string).collect();
+    let mut ids: Fast<String, u32> = vocab
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (t.clone(), i as u32))
+        .collect();
+    let mut byte_id = [0u32; 256];
+    for (b, ch) in chars.iter().enumerate() {
+        if seen[b] {
+            byte_id[b] = ids[&ch.to_string()];
+        }
+    }
+
+    // 3. Words as (id, length in characters) symbols; 4. pair counts and where they occur.
+    let mut words: Vec<Vec<(u32, u32)>> = words_bytes
+        .iter()
+        .map(|w| w.iter().map(|&b| (byte_id[usize::from(b)], 1)).collect())
+        .collect();
+    drop(words_bytes);
+    let mut pair_counts: Fast<u64, i64> = Fast::default();
+    let mut where_to_update: Fast<u64, Vec<u32>> = Fast::default();
+    for (i, w) in words.iter().enumerate() {
+        for win in w.windows(2) {
+            let p = pack(win[0].0, win[1].0);
+            *pair_counts.entry(p).or_default() += counts[i] as i64;
+            add_pos(where_to_update.entry(p).or_default(), i as u32);
+        }
+    }
+    let mut queue = BinaryHeap::with_capacity(pair_counts.len());
+    for (pair, pos) in where_to_update.drain() {
+        let count = pair_counts[&pair];
+        if count > 0 {
+            queue.push(Merge {
+                count: count as u64,
+                pair,
+                pos,
+            });
+        }
+    }
+
+    // 5. Merges, with the crate's stale-entry refresh and stopping rules.
+    let mut merges = Vec::new();
+    let mut changes: Vec<(u64, i32, u32)> = Vec::new();
+    while ids.len() < vocab_size {
+        let Some(mut top) = queue.pop() else { break };
+        let current = pair_counts[&top.pair];
+        if top.count as i64 != current {
+            top.count = current as u64;
+            queue.push(top);
+            continue;
+        }
+        if top.count < 1 || min_frequency > top.count {
+            break;
+        }
+        let (a, b) = unpack(top.pair);
+        let token = format!("{}{}", vocab[a as usize], vocab[b as usize]);
+        let new = if let Some(&id) = ids.get(&token) {
+            id
+        } else {
+            let id = vocab.len() as u32;
+            ids.insert(token.clone(), id);
+            vocab.push(token);
+            id
+        };
+        merges.push((a, b));
+        changes.clear();
+        for &i in &top.pos {
+            merge_word(
+                &mut words[i as usize],
+                a,
+                b,
+                new,
+                max_token_length,
+                |p, c| {
+                    changes.push((p, c, i));
+                },
+            );
+        }
+        for &(pair, change, i) in &changes {
+            *pair_counts.entry(pair).or_default() += i64::from(change) * counts[i as usize] as i64;
+            if change > 0 {
+                add_pos(where_to_update.entry(pair).or_default(), i);
+            }
+        }
+        for (pair, pos) in where_to_update.drain() {
+            let count = pair_counts[&pair];
+            if count > 0 {
+                queue.push(Merge {
+                    count: count as u64,
+                    pair,
+                    pos,
+                });
+            }
+        }
+    }
+    Trained { vocab, merges }
+}
+
+/// Merges every non-overlapping (a, b) of `word` left to right into `new`, reporting the pair
+/// count changes as the crate's `Word::merge` does (a new pair longer than `max_length`
+/// characters is merged but not counted).
+fn merge_word(
+    word: &mut Vec<(u32, u32)>,
+    a: u32,
+    b: u32,
+    new: u32,
+    max_length: usize,
+    mut change: impl FnMut(u64, i32),
+) {
+    let n = word.len();
+    let (mut r, mut w) = (0, 0);
+    while r < n {
+        if word[r].0 == a && r + 1 < n && word[r + 1].0 == b {
+            let len = word[r].1 + word[r + 1].1;
+            if w > 0 {
+                let prev = word[w - 1];
+                change(pack(prev.0, a), -1);
+                if ((prev.1 + len) as usize) < max_length {
+                    change(pack(prev.0, new), 1);
+                }
+            }
+            if r + 2 < n {
+                let next = word[r + 2];
+                change(pack(b, next.0), -1);
+                if ((next.1 + len) as usize) < max_length {
+                    change(pack(new, next.0), 1);
+                }
+            }
+            word[w] = (new, len);
+            r += 2;
+        } else {
+            word[w] = word[r];
+            r += 1;
+        }
+        w += 1;
+    }
+    word.truncate(w);
+}
+
+#[cfg(test)]
+mod tests {
+    //! Everything here is checked against the `tokenizers` crate itself: the split against its
+    //! ByteLevel pre-tokenizer, the trainer against its BpeTrainer (the saved files must be
+    //! identical) and the encoder against its encode, on random texts built to hit every
+    //! branch of the GPT-2 pattern.
+    use super::*;
+    use tokenizers::models::bpe::{BpeTrainer, BPE};
+    use tokenizers::models::TrainerWrapper;
+    use tokenizers::pre_tokenizers::byte_level::ByteLevel;
+    use tokenizers::{OffsetReferential, OffsetType, PreTokenizedString, PreTokenizer, Tokenizer};
+
+    fn lcg(state: &mut u64) -> u64 {
+        *state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        *state >> 33
+    }
+
+    /// Code points that exercise the pattern: contractions, spaces before each class, runs of
+    /// mixed whitespace (Unicode ones too), digits, letters, marks, symbols, controls.
+    const SPECIAL: &[u32] = &[
+        0x27, 0x27, 0x27, 0x20, 0x20, 0x20, 0x73, 0x74, 0x6D, 0x64, 0x72, 0x65, 0x76, 0x6C, 0x9,
+        0xA, 0xB, 0xC, 0xD, 0x85, 0xA0, 0x1680, 0x2000, 0x2028, 0x3000, 0x30, 0x39, 0xB2, 0xBC,
+        0x41, 0xAA, 0xB5, 0x300, 0x2B, 0x0, 0x7F, 0x661, 0x16EE,
+    ];
+
+    fn random_text(state: &mut u64, len: usize, top: u32) -> Vec<u32> {
+        (0..len)
+            .map(|_| {
+                if lcg(state).is_multiple_of(3) {
+                    SPECIAL[lcg(state) as usize % SPECIAL.len()]
+                } else {
+                    // Mostly a narrow band, as the rounded coefficients of one data set are.
+                    let c = (lcg(state) % u64::from(top)) as u32;
+                    if (0xD800..0xE000).contains(&c) {
+                        0x20
+                    } else {
+                        c
+                    }
+                }
+            })
+            .collect()
+    }
+
+    fn as_string(cps: &[u32]) -> String {
+        cps.iter().filter_map(|&c| char::from_u32(c)).collect()
+    }
+
+    #[test]
+    fn split_matches_the_crate() {
+        let pre = ByteLevel::new(false, true, true);
+        let mut state = 11;
+        for round in 0..3000 {
+            let top = [0x80, 0x800, 0x3400, 0x1_0000][round % 4];
+            let cps = random_text(&mut state, 1 + round % 60, top);
+            let s = as_string(&cps);
+            let mut pts = PreTokenizedString::from(s.as_str());
+            pre.pre_tokenize(&mut pts).unwrap();
+            let theirs: Vec<(usize, usize)> = pts
+                .get_splits(OffsetReferential::Original, OffsetType::Char)
+                .into_iter()
+                .map(|(_, o, _)| o)
+                .collect();
+            let mut ours = Vec::new();
+            split(&cps, |a, b| ours.push((a, b)));
+            assert_eq!(ours, theirs, "{s:?}");
+        }
+    }
+
+    #[test]
+    fn classes_match_oniguruma_one_by_one() {
+        // The table is built from runs over the whole plane; check single characters too.
+        let l = SysRegex::new(r"^\p{L}$").unwrap();
+        let n = SysRegex::new(r"^\p{N}$").unwrap();
+        let sp = SysRegex::new(r"^\s$").unwrap();
+        for cp in (0..0x3000).chain([0x1_0400, 0x1_D7CE, 0x2_0000, 0x1_F600]) {
+            let Some(ch) = char::from_u32(cp) else {
+                continue;
+            };
+            let s = ch.to_string();
+            let hit = |re: &SysRegex| re.find_iter(&s).next().is_some();
+            let expect = if hit(&l) {
+                Class::Letter
+            } else if hit(&n) {
+                Class::Number
+            } else if hit(&sp) {
+                Class::Space
+            } else {
+                Class::Other
+            };
+            assert_eq!(class_of(cp), expect, "U+{cp:04X}");
+        }
+    }
+
+    fn crate_fit(texts: &[String], alphabet: u32, vocab_size: usize) -> Tokenizer {
+        let trainer = BpeTrainer::builder()
+            .vocab_size(vocab_size)
+            .min_frequency(2)
+            .show_progress(false)
+            .special_tokens(vec![])
+            .initial_alphabet((0..alphabet).filter_map(char::from_u32).collect())
+            .max_token_length(Some(10_000))
+            .build();
+        let mut tok = Tokenizer::new(BPE::default());
+        tok.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
+        tok.train(&mut TrainerWrapper::BpeTrainer(trainer), texts.iter())
+            .unwrap();
+        tok
+    }
+
+    fn model_json(tok: &Tokenizer) -> serde_json::Value {
+        serde_json::to_value(tok.get_model()).unwrap()
+    }
+
+    /// (vocab, merges) of our trainer in the crate's serialised form.
+    fn ours_as_crate(t: &Trained) -> (serde_json::Value, Vec<(String, String)>) {
+        let vocab: serde_json::Map<String, serde_json::Value> = t
+            .vocab
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.clone(), i.into()))
+            .collect();
+        // The crate keeps one rank per pair, the last.
+        let mut last: HashMap<(u32, u32), usize> = HashMap::new();
+        for (r, &p) in t.merges.iter().enumerate() {
+            last.insert(p, r);
+        }
+        let mut merges: Vec<_> = last.into_iter().collect();
+        merges.sort_by_key(|&(_, r)| r);
+        let merges = merges
+            .into_iter()
+            .map(|((a, b), _)| (t.vocab[a as usize].clone(), t.vocab[b as usize].clone()))
+            .collect();
+        (serde_json::Value::Object(vocab), merges)
+    }
+
+    fn merges_of(tok: &Tokenizer) -> Vec<(String, String)> {
+        model_json(tok)["merges"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| {
+                (
+                    m[0].as_str().unwrap().to_owned(),
+                    m[1].as_str().unwrap().to_owned(),
+                )
+            })
+            .collect()
+    }
+
+    /// Texts shaped like FAST's: one band of code points with long runs of the "zero".
+    fn corpus(state: &mut u64, n: usize, len: usize, band: u32, zero: u32) -> Vec<Vec<u32>> {
+        (0..n)
+            .map(|_| {
+                (0..len)
+                    .map(|i| {
+                        if i > len / 4 && !lcg(state).is_multiple_of(4) {
+                            zero
+                        } else {
+                            (lcg(state) % u64::from(band)) as u32
+                        }
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn trainer_and_encoder_match_the_crate() {
+        let mut state = 5;
+        // (texts, length, band of code points, "zero" code point, vocab size)
+        for (n, len, band, zero, vocab) in [
+            (300, 40, 60, 30, 300),
+            (400, 98, 230, 110, 1024),
+            (200, 64, 400, 200, 600),
+            (150, 30, 2100, 1000, 2500),
+            (50, 20, 40, 20, 40),
+        ] {
+            let texts = corpus(&mut state, n, len, band, zero);
+            let strings: Vec<String> = texts.iter().map(|t| as_string(t)).collect();
+            let theirs = crate_fit(&strings, band, vocab);
+            let trained = train(texts.iter().map(Vec::as_slice), band, vocab, 2, 10_000);
+            let (our_vocab, our_merges) = ours_as_crate(&trained);
+            assert_eq!(
+                model_json(&theirs)["vocab"],
+                our_vocab,
+                "vocab, band {band}"
+            );
+            assert_eq!(merges_of(&theirs), our_merges, "merges, band {band}");
+
+            let encoder =
+                Encoder::new(&theirs.get_vocab(false), &merges_of(&theirs), false).unwrap();
+            let fresh = corpus(&mut state, 100, len, band, zero);
+            let mut scratch = Scratch::default();
+            for t in texts.iter().take(100).chain(&fresh) {
+                let expect = theirs.encode_fast(as_string(t).as_str(), false).unwrap();
+                let mut ids = Vec::new();
+                encoder.encode(t, &mut scratch, &mut ids).unwrap();
+                assert_eq!(ids, expect.get_ids(), "band {band}");
+            }
+        }
+    }
+
+    /// Merges that a trainer would not write (a token used before it is made, and
+    /// `ignore_merges`) go through the crate's heap order and give its ids.
+    #[test]
+    fn foreign_merges_match_the_crate() {
+        let chars = byte_level_chars();
+        let letters: Vec<String> = (b'a'..=b'e')
+            .map(|b| chars[usize::from(b)].to_string())
+            .collect();
+        let mut vocab: HashMap<String, u32> = letters
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.clone(), i as u32))
+            .collect();
+        for t in ["ab", "abc", "bc", "cd", "abcd", "dd", "ddd", "dddd"] {
+            let id = vocab.len() as u32;
+            vocab.insert(t.into(), id);
+        }
+        let merges: Vec<(String, String)> = [
+            ("ab", "c"),
+            ("a", "b"),
+            ("b", "c"),
+            ("abc", "d"),
+            ("d", "d"),
+            ("c", "d"),
+            ("dd", "d"),
+            ("dd", "dd"),
+        ]
+        .iter()
+        .map(|(a, b)| ((*a).to_owned(), (*b).to_owned()))
+        .collect();
+        for ignore in [false, true] {
+            let json = serde_json::json!({
+                "type": "BPE", "ignore_merges": ignore, "vocab": vocab, "merges": merges,
+            });
+            let model: BPE = serde_json::from_str(&json.to_string()).unwrap();
+            let mut tok = Tokenizer::new(model);
+            tok.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
+            let encoder = Encoder::new(&vocab, &merges, ignore).unwrap();
+            assert!(!encoder.monotone);
+            let mut state = 9;
+            let mut scratch = Scratch::default();
+            for _ in 0..2000 {
+                let len = 1 + lcg(&mut state) as usize % 12;
+                let cps: Vec<u32> = (0..len)
+                    .map(|_| u32::from(b'a') + (lcg(&mut state) % 5) as u32)
+                    .collect();
+                let s = as_string(&cps);
+                let expect = tok.encode_fast(s.as_str(), false).unwrap();
+                let mut ids = Vec::new();
+                encoder.encode(&cps, &mut scratch, &mut ids).unwrap();
+                assert_eq!(ids, expect.get_ids(), "{s:?}, ignore_merges {ignore}");
+            }
+        }
+    }
+}
