@@ -124,21 +124,26 @@ impl Dct {
     }
 
     /// `out (T, D) = DCT-III (the inverse) of c (T, D)` along T. Quantised chunks are mostly
-    /// zero coefficients, so only the non-zero ones are spread over time.
+    /// zero coefficients, so only the non-zero ones are spread over time, one column at a time
+    /// into a contiguous buffer (the inner loop then vectorises).
     fn inverse(&self, c: &[f64], d: usize, out: &mut [f64]) {
-        let s0 = (1.0 / self.n as f64).sqrt();
-        out.fill(0.0);
-        for k in 0..self.n {
-            let w = if k == 0 { s0 } else { self.ortho };
-            let basis = &self.cos[k * self.n..(k + 1) * self.n];
-            for (j, &v) in c[k * d..(k + 1) * d].iter().enumerate() {
+        let n = self.n;
+        let s0 = (1.0 / n as f64).sqrt();
+        let mut col = vec![0.0; n];
+        for j in 0..d {
+            col.fill(0.0);
+            for k in 0..n {
+                let v = c[k * d + j];
                 if v == 0.0 {
                     continue;
                 }
-                let v = w * v;
-                for (o, &b) in out[j..].iter_mut().step_by(d).zip(basis) {
+                let v = v * if k == 0 { s0 } else { self.ortho };
+                for (o, &b) in col.iter_mut().zip(&self.cos[k * n..(k + 1) * n]) {
                     *o += b * v;
                 }
+            }
+            for (i, &v) in col.iter().enumerate() {
+                out[i * d + j] = v;
             }
         }
     }
