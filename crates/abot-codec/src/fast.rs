@@ -58,6 +58,29 @@ fn map_chunks_with<S: Default, T: Send>(n: usize, f: impl Fn(&mut S, usize) -> T
     }
 }
 
+/// `f(i, out_i)` for every chunk, each writing its `width` values of one output buffer in place
+/// (no per-chunk vectors to gather afterwards); in parallel for large batches.
+fn fill_chunks<T: Send>(
+    n: usize,
+    width: usize,
+    f: impl Fn(usize, &mut [f64]) -> T + Sync,
+) -> (Vec<f64>, Vec<T>) {
+    let mut out = vec![0.0; n * width];
+    let results = if n >= PAR_MIN_CHUNKS && abot_kinematics::parallel::parallelism() {
+        abot_kinematics::parallel::note_pool_used();
+        out.par_chunks_mut(width)
+            .enumerate()
+            .map(|(i, o)| f(i, o))
+            .collect()
+    } else {
+        out.chunks_mut(width)
+            .enumerate()
+            .map(|(i, o)| f(i, o))
+            .collect()
+    };
+    (out, results)
+}
+
 /// The first error in chunk order, whatever the thread schedule, so messages are deterministic.
 fn first_error<T>(results: Vec<Result<T>>) -> Result<Vec<T>> {
     results.into_iter().collect()
@@ -371,13 +394,12 @@ impl FastTokenizer {
         let (t, d) = (time_horizon, action_dim);
         chunk_width("time_horizon", t, d)?;
         let dct = Dct::new(t);
-        let parts = map_chunks(tokens.len(), |i| {
-            let mut out = vec![0.0; t * d];
-            self.decode_one(tokens[i].as_ref(), &dct, d, &mut out)
-                .map(|()| out)
+        let (out, results) = fill_chunks(tokens.len(), t * d, |i, out| {
+            self.decode_one(tokens[i].as_ref(), &dct, d, out)
                 .map_err(|Fault(message)| CodecError::Decode { chunk: i, message })
         });
-        Ok(first_error(parts)?.concat())
+        first_error(results)?;
+        Ok(out)
     }
 
     /// Like [`decode`](Self::decode) but repairs what it can instead of failing: unknown and
@@ -393,18 +415,9 @@ impl FastTokenizer {
         let (t, d) = (time_horizon, action_dim);
         chunk_width("time_horizon", t, d)?;
         let dct = Dct::new(t);
-        let parts = map_chunks(tokens.len(), |i| {
-            let mut out = vec![0.0; t * d];
-            let ok = self.decode_lossy(tokens[i].as_ref(), &dct, d, &mut out);
-            (out, ok)
-        });
-        let mut actions = Vec::with_capacity(tokens.len() * t * d);
-        let mut valid = Vec::with_capacity(tokens.len());
-        for (out, ok) in parts {
-            actions.extend_from_slice(&out);
-            valid.push(ok);
-        }
-        Ok((actions, valid))
+        Ok(fill_chunks(tokens.len(), t * d, |i, out| {
+            self.decode_lossy(tokens[i].as_ref(), &dct, d, out)
+        }))
     }
 
     fn piece(&self, id: i64) -> Option<&[u8]> {

@@ -6,7 +6,7 @@ use abot_codec::fast::{FastTokenizer as CoreFast, MAX_VOCAB_SIZE};
 use abot_codec::CodecError;
 use numpy::IntoPyArray;
 use pyo3::prelude::*;
-use pyo3::types::{PyBool, PyBytes, PyInt, PyString};
+use pyo3::types::{PyBool, PyBytes, PyInt, PyList, PyString};
 use std::path::PathBuf;
 
 /// `(T, D)` of a chunk batch `(N, T, D)` (or of one chunk `(T, D)` where `single` allows it).
@@ -53,17 +53,24 @@ fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<Vec<Vec<i64>
         if row.is_instance_of::<PyString>() || row.is_instance_of::<PyBytes>() {
             return Err(not_rows());
         }
-        let items = row.try_iter().map_err(|_| {
-            type_error(
-                "tokens",
-                format!(
-                    "tokens[{i}] must be a list of ints, got {}",
-                    row.get_type()
-                        .name()
-                        .map_or_else(|_| "?".into(), |n| n.to_string())
-                ),
-            )
-        })?;
+        // Lists (what encode returns) are read directly; any other iterable goes through
+        // the iterator protocol.
+        let items: Box<dyn Iterator<Item = PyResult<Bound<'_, PyAny>>>> =
+            if let Ok(list) = row.cast::<PyList>() {
+                Box::new(list.iter().map(Ok))
+            } else {
+                Box::new(row.try_iter().map_err(|_| {
+                    type_error(
+                        "tokens",
+                        format!(
+                            "tokens[{i}] must be a list of ints, got {}",
+                            row.get_type()
+                                .name()
+                                .map_or_else(|_| "?".into(), |n| n.to_string())
+                        ),
+                    )
+                })?)
+            };
         let mut ids = Vec::new();
         for (j, item) in items.enumerate() {
             let item = item?;
