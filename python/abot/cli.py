@@ -99,13 +99,7 @@ def _sim_eval(args: argparse.Namespace) -> int:
     from abot.sim.suites import EVAL, RECORD, get_suite
 
     if args.policy not in ("expert",) and not args.policy.startswith("replay:"):
-        from abot.policy.evaluate import closed_loop
-
-        closed_loop(
-            args.policy, args.suite, tuple(args.tasks or ()) or None, args.episodes, args.out,
-            steps=args.steps, execute=args.execute, seed=args.seed, videos=args.videos,
-            workers=args.workers, time_limit=args.time_limit,
-        )  # fmt: skip
+        _closed_loop(args, args.policy, time_limit=args.time_limit)
         return 0
 
     suite = get_suite(args.suite)
@@ -148,17 +142,24 @@ def _flat(v: object) -> str:
     return ",".join(map(str, v)) if isinstance(v, list) else str(v)
 
 
+def _closed_loop(args: argparse.Namespace, checkpoint: str, **extra: object) -> None:
+    """A trained checkpoint in the simulation harness (`abot eval` and `abot sim eval`)."""
+    from abot.policy.evaluate import closed_loop
+
+    closed_loop(
+        checkpoint, args.suite, tuple(args.tasks or ()) or None, args.episodes, args.out,
+        steps=args.steps, execute=args.execute, seed=args.seed, videos=args.videos,
+        workers=args.workers, **extra,
+    )  # fmt: skip
+
+
 def _eval(args: argparse.Namespace) -> int:
-    from abot.policy.evaluate import closed_loop, mae_table, validation_mae
+    from abot.policy.evaluate import mae_table, validation_mae
 
     print("validation MAE (unified units):")
     print(mae_table(validation_mae(args.checkpoint, steps=args.steps)))
     if args.suite:
-        closed_loop(
-            args.checkpoint, args.suite, tuple(args.tasks or ()) or None, args.episodes,
-            args.out, steps=args.steps, execute=args.execute, seed=args.seed,
-            videos=args.videos, workers=args.workers,
-        )  # fmt: skip
+        _closed_loop(args, args.checkpoint)
     return 0
 
 
