@@ -170,12 +170,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo = sub.add_parser(
         "demo", help="record, convert, train the small AML policy and evaluate it closed-loop"
     )
-    demo.add_argument("--out", default="runs/demo")
+    demo.add_argument("--out", help="results folder (default runs/demo, runs/demo-state)")
     demo.add_argument("--episodes", type=int, default=20, help="recorded per task")
     demo.add_argument("--eval-episodes", type=int, default=10, help="evaluated per task")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--tasks", nargs="*", help="MetaWorld tasks (default: MT10)")
+    demo.add_argument(
+        "--state",
+        action="store_true",
+        help="privileged state (MetaWorld's 39-D observation) instead of camera images",
+    )
     demo.add_argument(
         "--set",
         action="append",
@@ -277,8 +282,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             from abot.sim.metaworld_suite import TRAIN_TASKS
 
             tasks = tuple(args.tasks or TRAIN_TASKS)
-            return run(args.out, args.episodes, args.eval_episodes, args.seed, args.workers,
-                       args.set, tasks)  # fmt: skip
+            out = args.out or ("runs/demo-state" if args.state else "runs/demo")
+            return run(out, args.episodes, args.eval_episodes, args.seed, args.workers,
+                       args.set, tasks, state=args.state)  # fmt: skip
         if args.command == "fk-demo":
             from abot.fk_demo import run as fk_run
 

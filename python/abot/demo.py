@@ -9,6 +9,11 @@
 6. write the plots (loss curves, sampling diagnostics, rollout GIFs) and a summary to
    ``runs/demo/``.
 
+With ``--state`` (``runs/demo-state/``) the same job runs on privileged state instead:
+nothing is rendered, and the policy sees MetaWorld's whole 39-D observation — the objects'
+poses and the goal included — as one token (``observation.native_state``), with the
+proprioception and the instruction. It is the floor to compare the image policy against.
+
 Every stage resumes: a rerun skips what is complete and continues what is not. The result is
 deterministic per seed.
 """
@@ -70,6 +75,7 @@ def run(
     workers: int = 2,
     overrides: list[str] | None = None,
     tasks: tuple[str, ...] = tuple(TRAIN_TASKS),
+    state: bool = False,
 ) -> int:
     from abot.data.convert import convert
     from abot.data.loader import UniActDataset
@@ -85,11 +91,12 @@ def run(
     t0 = time.perf_counter()
     times: dict[str, float] = {}
     raw, uni = out / "data" / "metaworld", out / "data" / "uniact"
+    cameras = {} if state else CAMERAS
     _stage(f"1. record {len(tasks)} MetaWorld tasks with the scripted experts "
            f"({episodes} episodes per task)")  # fmt: skip
     t = time.perf_counter()
     if not (raw / META_SIM).is_file():
-        record("metaworld", list(tasks), episodes, raw, cameras=list(CAMERAS), size=64,
+        record("metaworld", list(tasks), episodes, raw, cameras=list(cameras), size=64,
                seed=seed, workers=workers)  # fmt: skip
     else:
         print(f"{raw} is complete; kept")
@@ -98,7 +105,7 @@ def run(
     t = time.perf_counter()
     if not (uni / "meta" / "abot_stats.json").is_file():
         src = parse_source(f"metaworld:{raw}")
-        keys = {f"observation.images.{c}": name for c, name in CAMERAS.items()}
+        keys = {f"observation.images.{c}": name for c, name in cameras.items()}
         kept = tuple(c for c in src.exclude_cameras if c not in keys)
         src = replace(src, cameras=keys, exclude_cameras=kept)
         convert([src], uni, workers=workers)
@@ -110,9 +117,12 @@ def run(
     for path in write_report(FrameIndex.from_dataset(ds), list(ds.meta["embodiments"]),
                              out / "sampling").values():  # fmt: skip
         print(path)
-    _stage("4. train the small AML policy (image + proprioception + instruction)")
+    inputs = "privileged state" if state else "image"
+    _stage(f"4. train the small AML policy ({inputs} + proprioception + instruction)")
     t = time.perf_counter()
     cfg = replace(RECIPES["demo"], data=str(uni), out=str(out / "train"), seed=seed)
+    if state:
+        cfg = replace(cfg, cameras=(), native_state=True)
     cfg = override(cfg, overrides or [])
     ckpt = train(cfg)
     times["train"] = time.perf_counter() - t
@@ -123,7 +133,8 @@ def run(
     print("validation MAE on held-out episodes (unified units):")
     print(mae_table(mae))
     summary = closed_loop(ckpt, "metaworld", tuple(tasks), eval_episodes, out / "eval",
-                          seed=seed, videos=1, workers=workers, progress=False)  # fmt: skip
+                          seed=seed, videos=0 if state else 1, workers=workers,
+                          progress=False)  # fmt: skip
     times["evaluate"] = time.perf_counter() - t
     _stage("6. plots and summary")
     loss_png = plot_losses(Path(cfg.out) / "metrics.jsonl", out)
@@ -132,7 +143,8 @@ def run(
         "seconds": {**times, "total": time.perf_counter() - t0}, "config": cfg.__dict__,
     }  # fmt: skip
     (out / "demo_summary.json").write_text(json.dumps(result, indent=1, default=str))
-    print(f"plots: {loss_png}, {out / 'sampling'}/*.png, {out / 'eval' / 'videos'}/*.gif")
+    gifs = "" if state else f", {out / 'eval' / 'videos'}/*.gif"
+    print(f"plots: {loss_png}, {out / 'sampling'}/*.png{gifs}")
     print(f"\nclosed-loop success ({eval_episodes} evaluation episodes per task, "
           "seeds disjoint from the recorded ones):")  # fmt: skip
     print(table(summary))

@@ -1,6 +1,7 @@
 """`abot train`, `abot eval` and `abot demo` from the command line."""
 
 import json
+from pathlib import Path
 
 from abot.cli import main
 
@@ -35,3 +36,17 @@ def test_demo_runs_end_to_end_at_toy_scale(tmp_path, capsys):
     assert (out / "loss_curves.png").is_file() and list((out / "sampling").glob("*.png"))
     assert list((out / "eval" / "videos").glob("*.gif"))
     assert main(args) == 0  # a rerun reuses every finished stage
+
+
+def test_state_demo_runs_without_cameras(tmp_path, capsys):
+    out = tmp_path / "demo-state"
+    args = ["demo", "--state", "--out", str(out), "--episodes", "2", "--eval-episodes", "1",
+            "--tasks", "reach-v3", *TINY, "--set", "max_steps=3", "--set", "workers=0"]  # fmt: skip
+    assert main(args) == 0
+    assert "privileged state" in capsys.readouterr().out
+    summary = json.loads((out / "demo_summary.json").read_text())
+    assert summary["closed_loop"]["overall"]["episodes"] == 1
+    state = json.loads((Path(summary["checkpoint"]) / "state.json").read_text())
+    assert state["policy"]["native_state"] == 39 and state["policy"]["cameras"] == []
+    info = json.loads((out / "data" / "metaworld" / "meta" / "info.json").read_text())
+    assert not [k for k in info["features"] if k.startswith("observation.images.")]

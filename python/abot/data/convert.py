@@ -58,6 +58,8 @@ DATASET_INDEX = "dataset_index"
 EMBODIMENT_INDEX = "embodiment_index"
 SOURCE_EPISODE = "source_episode_index"
 SUBTASK_INDEX = "subtask_index"
+# The source's own state vector, zero-padded to the widest source (privileged-state policies).
+NATIVE_STATE = "observation.native_state"
 IMAGE_PREFIX = "observation.images."
 # Meta files added to lerobot's.
 META_SOURCES = "meta/abot_sources.json"
@@ -421,6 +423,7 @@ def _stage(job: tuple[int, int, Path], cfg: CleaningConfig) -> Path:
         tmp,
         unified=unified,
         state=ustate,
+        native=states,
         mask=mask,
         task_index=fixed_list(rows, "task_index", np.int64)[:, 0],
         verdict=np.array(json.dumps({"dropped": dropped, "details": details})),
@@ -457,10 +460,11 @@ def _stage_all(
 # --- writing ----------------------------------------------------------------------------------
 
 
-def _features(cameras: dict[str, list[int]]) -> dict[str, dict[str, Any]]:
+def _features(cameras: dict[str, list[int]], native_dim: int) -> dict[str, dict[str, Any]]:
     feats: dict[str, dict[str, Any]] = {
         ACTION: {"dtype": "float64", "shape": (14,), "names": None},
         STATE: {"dtype": "float64", "shape": (14,), "names": None},
+        NATIVE_STATE: {"dtype": "float32", "shape": (native_dim,), "names": None},
         ACTION_MASK: {"dtype": "bool", "shape": (14,), "names": None},
         CAMERA_MASK: {
             "dtype": "bool",
@@ -564,10 +568,11 @@ def _write_episodes(
     datasets.disable_progress_bars()
     if root.exists():
         shutil.rmtree(root)
+    native_dim = max(p.source.spec.state_dim for p in _plans.values())
     ds = LeRobotDataset.create(
         repo_id=repo_id,
         fps=int(round(fps)),
-        features=_features(cameras),
+        features=_features(cameras, native_dim),
         root=root,
         use_videos=False,
         image_writer_threads=4 if cameras else 0,
@@ -578,6 +583,13 @@ def _write_episodes(
         plan = _plans[e.plan_index]
         with np.load(e.staged) as z:
             unified, ustate, mask, task_index = z["unified"], z["state"], z["mask"], z["task_index"]
+            if "native" not in z:
+                raise RuntimeError(
+                    f"{e.staged}: a staging file from an older abot without the native state; "
+                    "delete the .partial folder and convert again"
+                )
+            native = np.zeros((len(unified), native_dim), dtype=np.float32)
+            native[:, : z["native"].shape[1]] = z["native"]
         length = len(unified)
         reader = _reader(plan)
         images = {
@@ -590,6 +602,7 @@ def _write_episodes(
             frame: dict[str, Any] = {
                 ACTION: unified[t],
                 STATE: ustate[t],
+                NATIVE_STATE: native[t],
                 ACTION_MASK: mask,
                 CAMERA_MASK: cam_mask,
                 DATASET_INDEX: np.array([e.plan_index]),

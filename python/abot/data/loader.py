@@ -79,6 +79,9 @@ class UniActDataset(Dataset):
             or the overall ones.
         cameras: camera names to return (default all; ``()`` for numbers only).
         clip: clip quantile-normalised values to [-1, 1].
+        native_state: also return each frame's source state vector as it was recorded
+            (``observation.native_state``, zero-padded to the widest source, not normalised):
+            the privileged state of simulated sources, e.g. MetaWorld's object poses.
     """
 
     def __init__(
@@ -89,6 +92,7 @@ class UniActDataset(Dataset):
         level: Level = "dataset",
         cameras: Sequence[str] | None = None,
         clip: bool = False,
+        native_state: bool = False,
     ) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -108,6 +112,12 @@ class UniActDataset(Dataset):
             raise ValueError(f"cameras {sorted(unknown)} not in the dataset; it has {all_cams}")
         self.fps = float(info["fps"])
         img_cols = [names.IMAGE_PREFIX + c for c in self.cameras]
+        if native_state and names.NATIVE_STATE not in info["features"]:
+            raise ValueError(
+                f"native_state: {self.root} has no {names.NATIVE_STATE} column (converted by an "
+                "older abot); convert the sources again"
+            )
+        native_cols = [names.NATIVE_STATE] if native_state else []
         table = read_columns(
             self.root,
             [
@@ -120,9 +130,11 @@ class UniActDataset(Dataset):
                 names.SUBTASK_INDEX,
                 "episode_index",
                 "task_index",
+                *native_cols,
                 *img_cols,
             ],
         )
+        self.native = fixed_list(table, names.NATIVE_STATE, np.float32) if native_state else None
         action = fixed_list(table, names.ACTION)  # (N, 14)
         state = fixed_list(table, names.STATE)
         self.mask = fixed_list(table, names.ACTION_MASK, bool)
@@ -210,12 +222,19 @@ class UniActDataset(Dataset):
             INSTRUCTION: [self.tasks[int(t)] for t in self.task[idx]],
             SUBTASK: [self.subtasks[int(s)] if s >= 0 else "" for s in self.subtask[idx]],
         }
+        if self.native is not None:
+            batch[names.NATIVE_STATE] = self.native[idx]
         for cam, images in self.images.items():
             batch[names.IMAGE_PREFIX + cam] = images.batch(idx)
         return batch
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         return _item(self.get_batch([i]))
+
+    @property
+    def native_dim(self) -> int:
+        """Width of ``observation.native_state`` (0 unless asked for)."""
+        return 0 if self.native is None else self.native.shape[1]
 
 
 def _window(idx: np.ndarray, horizon: int, stop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

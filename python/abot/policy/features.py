@@ -24,6 +24,7 @@ from torch import nn
 
 IMAGE_PREFIX = "observation.images."
 STATE = "observation.state"
+NATIVE_STATE = "observation.native_state"
 
 _WORD = re.compile(r"[a-z0-9]+")
 
@@ -84,6 +85,9 @@ class EmbeddedFeatures(FeatureProvider):
         dim: token width.
         max_words: instruction tokens kept.
         state_token: also one token of the (normalised) low-dimensional state.
+        native_state: width of the source's own state vector (``observation.native_state``)
+            to add as one more token, through a small MLP (0 off): the privileged-state
+            variant, e.g. MetaWorld's 39-D observation with the objects' poses.
         shift: random-shift augmentation in pixels while training (0 off).
     """
 
@@ -95,6 +99,7 @@ class EmbeddedFeatures(FeatureProvider):
         max_words: int = 16,
         state_token: bool = False,
         state_dim: int = 14,
+        native_state: int = 0,
         shift: int = 4,
     ) -> None:
         super().__init__()
@@ -106,6 +111,11 @@ class EmbeddedFeatures(FeatureProvider):
         self.embed = nn.Embedding(len(self.vocabulary) + 2, dim, padding_idx=0)
         self.word_pos = nn.Parameter(torch.randn(max_words, dim) * 0.02)
         self.state = nn.Linear(state_dim, dim) if state_token else None
+        self.native = (
+            nn.Sequential(nn.Linear(native_state, dim), nn.GELU(), nn.Linear(dim, dim))
+            if native_state
+            else None
+        )
         self.generator: torch.Generator | None = None  # set by the trainer for reproducibility
 
     def token_ids(self, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -136,6 +146,9 @@ class EmbeddedFeatures(FeatureProvider):
             masks.append(real[:, None].expand(-1, 64))
         if self.state is not None:
             tokens.append(self.state(batch[STATE].to(device).float())[:, None])
+            masks.append(torch.ones(len(ids), 1, dtype=torch.bool, device=device))
+        if self.native is not None:
+            tokens.append(self.native(batch[NATIVE_STATE].to(device).float())[:, None])
             masks.append(torch.ones(len(ids), 1, dtype=torch.bool, device=device))
         return torch.cat(tokens, dim=1), torch.cat(masks, dim=1)
 

@@ -124,6 +124,15 @@ class TrainedPolicy:
             "instruction": [str(observation.get("instruction", ""))],
             "camera_mask": torch.ones(1, len(self.cfg.cameras), dtype=torch.bool),
         }
+        if self.cfg.native_state:
+            if len(state) > self.cfg.native_state:
+                raise ValueError(
+                    f"observation['state']: {len(state)} values, the policy was trained on "
+                    f"native states of width {self.cfg.native_state}"
+                )
+            native = np.zeros((1, self.cfg.native_state), dtype=np.float32)
+            native[0, : len(state)] = state
+            batch["observation.native_state"] = torch.from_numpy(native)
         images = observation.get("images", {})
         for cam in self.cfg.cameras:
             key = self.camera_map[cam]

@@ -39,6 +39,7 @@ class PolicyConfig:
     cameras: tuple[str, ...] = ()
     vocabulary: tuple[str, ...] = ()
     state_token: bool = False
+    native_state: int = 0  # width of observation.native_state given as a token (0 off)
     image_size: int = 0  # (square) training images; others are resized at inference
     shift: int = 4  # random-shift augmentation (pixels)
     dropout: float = 0.0
@@ -75,8 +76,9 @@ def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
     base: FeatureProvider
     if cfg.features == "embedded":
         base = EmbeddedFeatures(
-            cfg.cameras, cfg.vocabulary, dim=dim, state_token=cfg.state_token, shift=cfg.shift
-        )
+            cfg.cameras, cfg.vocabulary, dim=dim, state_token=cfg.state_token,
+            native_state=cfg.native_state, shift=cfg.shift,
+        )  # fmt: skip
     else:
         from abot.policy.vlm import VLMFeatures
 

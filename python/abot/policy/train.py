@@ -55,6 +55,7 @@ class TrainConfig:
     features: str = "embedded"
     cameras: tuple[str, ...] | None = None  # default: all of the dataset's
     state_token: bool = False
+    native_state: bool = False  # a token of the source's own (privileged) state vector
     vlm_layer: str = "last"
     action_queries: int = 0
     encoder3d: str = ""  # "package.module:function" -> (3D encoder, token width)
@@ -90,10 +91,14 @@ class TrainConfig:
     progress: bool = True
 
     def policy_config(
-        self, cameras: tuple[str, ...], vocabulary: tuple[str, ...], image_size: int
+        self,
+        cameras: tuple[str, ...],
+        vocabulary: tuple[str, ...],
+        image_size: int,
+        native_dim: int = 0,
     ) -> PolicyConfig:
         return PolicyConfig(
-            image_size=image_size,
+            image_size=image_size, native_state=native_dim,
             size=self.size, horizon=self.horizon, prediction=self.prediction,
             schedule=self.schedule, k_draws=self.k_draws, steps=self.steps, head=self.head,
             features=self.features, cameras=cameras, vocabulary=vocabulary,
@@ -203,6 +208,7 @@ class Data:
         self.ds = UniActDataset(
             cfg.data, horizon=cfg.horizon, mode=cfg.norm,  # type: ignore[arg-type]
             cameras=None if cfg.cameras is None else list(cfg.cameras),
+            native_state=cfg.native_state,
         )  # fmt: skip
         index = FrameIndex.from_dataset(self.ds)
         rule = _split_rule(cfg.val_split)
@@ -413,7 +419,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
     _barrier()
-    pcfg = cfg.policy_config(data.cameras, data.vocabulary, data.image_size)
+    pcfg = cfg.policy_config(data.cameras, data.vocabulary, data.image_size, data.ds.native_dim)
     tokenizer = None
     if cfg.head in ("fast", "both"):
         tokenizer, longest = _fast_tokenizer(cfg, data, out)

@@ -1,0 +1,61 @@
+"""The privileged-state variant: the source's own state vector carried through conversion, the
+loader, the policy and inference (`abot demo --state`)."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from abot.data.loader import RawDataset, UniActDataset
+from abot.policy.model import AMLPolicy, PolicyConfig
+
+
+def test_native_state_is_the_recorded_observation(mw_uniact):
+    ds = UniActDataset(mw_uniact, cameras=(), native_state=True)
+    assert ds.native_dim == 39  # MetaWorld's observation: hand, gripper, objects, goal
+    raw = RawDataset(mw_uniact.parent / "raw", keys=("observation.state",))
+    # Every source episode was kept, in order, so frames line up one to one.
+    assert len(raw) == len(ds)
+    idx = [0, 7, len(ds) - 1]
+    np.testing.assert_allclose(
+        ds.get_batch(idx)["observation.native_state"],
+        raw.get_batch(idx)["observation.state"],
+        rtol=0, atol=1e-6,  # stored as float32
+    )  # fmt: skip
+    # Off by default: not read, not returned.
+    plain = UniActDataset(mw_uniact, cameras=())
+    assert plain.native_dim == 0 and "observation.native_state" not in plain.get_batch([0])
+
+
+def test_older_dataset_without_the_column_is_a_clear_error(mw_uniact, tmp_path):
+    old = tmp_path / "old"
+    shutil.copytree(mw_uniact, old)
+    info = json.loads((old / "meta/info.json").read_text())
+    del info["features"]["observation.native_state"]
+    (old / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="native_state: .* no observation.native_state column"):
+        UniActDataset(old, native_state=True)
+
+
+def test_policy_has_a_native_state_token():
+    cfg = PolicyConfig(size="tiny", horizon=4, native_state=5, vocabulary=("reach",))
+    features = AMLPolicy(cfg).features
+    batch = {
+        "observation.state": torch.zeros(2, 14),
+        "observation.native_state": torch.zeros(2, 5),
+        "instruction": ["reach", "reach"],
+    }
+    tokens, mask = features(batch)
+    plain, _ = AMLPolicy(PolicyConfig(size="tiny", horizon=4, vocabulary=("reach",))).features(
+        batch
+    )
+    assert tokens.shape[1] == plain.shape[1] + 1 and mask[:, -1].all()
+    batch["observation.native_state"] = torch.ones(2, 5)
+    changed, _ = features(batch)
+    assert torch.equal(changed[:, :-1], tokens[:, :-1])
+    assert not torch.allclose(changed[:, -1], tokens[:, -1])
+    del batch["observation.native_state"]
+    with pytest.raises(KeyError):
+        features(batch)
