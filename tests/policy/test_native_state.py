@@ -59,3 +59,16 @@ def test_policy_has_a_native_state_token():
     del batch["observation.native_state"]
     with pytest.raises(KeyError):
         features(batch)
+
+
+def test_native_state_is_standardised_with_training_statistics():
+    cfg = PolicyConfig(size="tiny", horizon=4, native_state=3, vocabulary=("reach",))
+    features = AMLPolicy(cfg).features
+    x = np.array([[0.10, 5.0, 0.0], [0.12, 7.0, 0.0], [0.14, 9.0, 0.0]])
+    features.set_native_stats(x)
+    np.testing.assert_allclose(features.native_mean.numpy(), [0.12, 7.0, 0.0], rtol=1e-6)
+    std = x.std(axis=0)
+    np.testing.assert_allclose(features.native_scale.numpy(), [1 / std[0], 1 / std[1], 0.0],
+                               rtol=1e-5)  # fmt: skip
+    # They are part of the weights, so a checkpoint carries them.
+    assert {"native_mean", "native_scale"} <= {k.split(".")[-1] for k in features.state_dict()}

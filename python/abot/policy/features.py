@@ -19,6 +19,7 @@ import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -87,7 +88,8 @@ class EmbeddedFeatures(FeatureProvider):
         state_token: also one token of the (normalised) low-dimensional state.
         native_state: width of the source's own state vector (``observation.native_state``)
             to add as one more token, through a small MLP (0 off): the privileged-state
-            variant, e.g. MetaWorld's 39-D observation with the objects' poses.
+            variant, e.g. MetaWorld's 39-D observation with the objects' poses. It is
+            standardised with statistics kept in the weights (:meth:`set_native_stats`).
         shift: random-shift augmentation in pixels while training (0 off).
     """
 
@@ -116,7 +118,21 @@ class EmbeddedFeatures(FeatureProvider):
             if native_state
             else None
         )
+        if native_state:
+            # Raw observations mix metres, quaternions and 0-1 grippers, and a goal that moves
+            # by centimetres is invisible unscaled; buffers travel with the checkpoint.
+            self.register_buffer("native_mean", torch.zeros(native_state))
+            self.register_buffer("native_scale", torch.ones(native_state))
         self.generator: torch.Generator | None = None  # set by the trainer for reproducibility
+
+    def set_native_stats(self, x: np.ndarray) -> None:
+        """Standardise the native state with the mean and std of the training frames ``x``
+        (N, width); constant dims (padding among them) map to 0."""
+        x = np.asarray(x, dtype=np.float64)
+        mean, std = x.mean(axis=0), x.std(axis=0)
+        scale = np.where(std > 1e-8, 1.0 / np.maximum(std, 1e-8), 0.0)
+        self.native_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.native_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
 
     def token_ids(self, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, max_words) word ids and their mask."""
@@ -148,7 +164,8 @@ class EmbeddedFeatures(FeatureProvider):
             tokens.append(self.state(batch[STATE].to(device).float())[:, None])
             masks.append(torch.ones(len(ids), 1, dtype=torch.bool, device=device))
         if self.native is not None:
-            tokens.append(self.native(batch[NATIVE_STATE].to(device).float())[:, None])
+            x = (batch[NATIVE_STATE].to(device).float() - self.native_mean) * self.native_scale
+            tokens.append(self.native(x)[:, None])
             masks.append(torch.ones(len(ids), 1, dtype=torch.bool, device=device))
         return torch.cat(tokens, dim=1), torch.cat(masks, dim=1)
 

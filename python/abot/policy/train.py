@@ -216,6 +216,7 @@ class Data:
             index, {n: rule for n in index.dataset_names}, seed=cfg.seed
         )
         val = index.restrict(self.val_episodes)
+        self.train_frames = ~val
         p = frame_probabilities(index, cfg.sampling, keep=~val, inner=cfg.inner)
         self.sampler = FrameSampler(p, seed=cfg.seed, rank=rank, world_size=world)
         frames = np.flatnonzero(val)
@@ -427,6 +428,8 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         pcfg = replace(pcfg, fast_vocab=tokenizer.bpe_vocab_size, fast_len=2 * longest)
     model = AMLPolicy(pcfg).to(device)
     model.features.generator = gen  # type: ignore[assignment]
+    if data.ds.native is not None:
+        model.features.set_native_stats(data.ds.native[data.train_frames])  # type: ignore[operator]
     if cfg.init and resume is None:
         src = latest_checkpoint(cfg.init)
         if src is None:
