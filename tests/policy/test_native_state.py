@@ -72,3 +72,26 @@ def test_native_state_is_standardised_with_training_statistics():
                                rtol=1e-5)  # fmt: skip
     # They are part of the weights, so a checkpoint carries them.
     assert {"native_mean", "native_scale"} <= {k.split(".")[-1] for k in features.state_dict()}
+
+
+def test_non_finite_native_state_is_a_clear_error(mw_uniact, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    bad = tmp_path / "bad"
+    shutil.copytree(mw_uniact, bad)
+    path = next((bad / "data").rglob("*.parquet"))
+    table = pq.read_table(path)
+    rows = table["observation.native_state"].to_pylist()
+    rows[3][5] = float("nan")
+    col = pa.array(rows, type=table.schema.field("observation.native_state").type)
+    i = table.schema.get_field_index("observation.native_state")
+    pq.write_table(table.set_column(i, "observation.native_state", col), path)
+    with pytest.raises(ValueError, match=r"native_state: frame 3, dim 5 .* is nan"):
+        UniActDataset(bad, cameras=(), native_state=True)
+    UniActDataset(bad, cameras=())  # not read unless asked for
+
+
+def test_native_state_needs_the_embedded_features():
+    with pytest.raises(ValueError, match="native_state: only the embedded features"):
+        PolicyConfig(size="tiny", native_state=3, features="vlm:/nowhere")

@@ -135,6 +135,13 @@ class UniActDataset(Dataset):
             ],
         )
         self.native = fixed_list(table, names.NATIVE_STATE, np.float32) if native_state else None
+        if self.native is not None and not np.isfinite(self.native).all():
+            row, dim = np.argwhere(~np.isfinite(self.native))[0]
+            raise ValueError(
+                f"native_state: frame {row}, dim {dim} of {names.NATIVE_STATE} is "
+                f"{self.native[row, dim]}; the source state holds non-finite values (only the "
+                "dims the spec maps are checked at conversion)"
+            )
         action = fixed_list(table, names.ACTION)  # (N, 14)
         state = fixed_list(table, names.STATE)
         self.mask = fixed_list(table, names.ACTION_MASK, bool)

@@ -60,6 +60,11 @@ class PolicyConfig:
             raise ValueError(f"horizon and steps must be >= 1, got {self.horizon}, {self.steps}")
         if not (self.features == "embedded" or self.features.startswith("vlm:")):
             raise ValueError(f"features must be 'embedded' or 'vlm:FOLDER', got {self.features!r}")
+        if self.native_state and self.features != "embedded":
+            raise ValueError(
+                f"native_state: only the embedded features take a native-state token, not "
+                f"{self.features!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -429,13 +429,17 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     model = AMLPolicy(pcfg).to(device)
     model.features.generator = gen  # type: ignore[assignment]
     if data.ds.native is not None:
-        model.features.set_native_stats(data.ds.native[data.train_frames])  # type: ignore[operator]
+        # Under a 3D stream the embedded features sit inside Fused3D. An init= checkpoint
+        # loaded below brings its own statistics, which its weights were trained with.
+        embedded = getattr(model.features, "base", model.features)
+        embedded.set_native_stats(data.ds.native[data.train_frames])  # type: ignore[operator]
     if cfg.init and resume is None:
         src = latest_checkpoint(cfg.init)
         if src is None:
             raise FileNotFoundError(f"init {cfg.init!r}: no checkpoint there")
         _load_weights(model, src, ema=True)
     ema = {k: v.detach().clone() for k, v in model.state_dict().items()} if cfg.ema > 0 else None
+    buffers = {k for k, _ in model.named_buffers()}  # constants: copied, not averaged
     opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
     step = 0
     if resume is not None:
@@ -496,7 +500,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             if ema is not None:
                 with torch.no_grad():
                     for k, v in model.state_dict().items():
-                        if v.dtype.is_floating_point:
+                        if v.dtype.is_floating_point and k not in buffers:
                             ema[k].mul_(cfg.ema).add_(v.detach(), alpha=1 - cfg.ema)
                         else:
                             ema[k].copy_(v)
