@@ -53,56 +53,6 @@ fn unpack(p: u64) -> (u32, u32) {
     ((p >> 32) as u32, p as u32)
 }
 
-/// (left, right) → (rank, merged id), open addressing at a load of at most ¼: nearly every
-/// lookup is one multiply and one probe, which matters because every merge step looks up the
-/// pairs it creates before the next step can start.
-#[derive(Clone)]
-struct PairTable {
-    slots: Vec<(u64, u32, u32)>,
-    shift: u32,
-}
-
-impl PairTable {
-    const EMPTY: u64 = u64::MAX;
-
-    fn new(pairs: impl ExactSizeIterator<Item = (u64, (u32, u32))>) -> Self {
-        let size = (pairs.len() * 4).next_power_of_two().max(64);
-        let mut t = Self {
-            slots: vec![(Self::EMPTY, 0, 0); size],
-            shift: 64 - size.trailing_zeros(),
-        };
-        for (key, (rank, new)) in pairs {
-            let mut i = t.slot(key);
-            while t.slots[i].0 != Self::EMPTY {
-                i = (i + 1) & (size - 1);
-            }
-            t.slots[i] = (key, rank, new);
-        }
-        t
-    }
-
-    #[inline]
-    fn slot(&self, key: u64) -> usize {
-        (key.wrapping_mul(MIX) >> self.shift) as usize
-    }
-
-    #[inline]
-    fn get(&self, key: u64) -> Option<(u32, u32)> {
-        let mask = self.slots.len() - 1;
-        let mut i = self.slot(key);
-        loop {
-            let (k, rank, new) = self.slots[i];
-            if k == key {
-                return Some((rank, new));
-            }
-            if k == Self::EMPTY {
-                return None;
-            }
-            i = (i + 1) & mask;
-        }
-    }
-}
-
 /// GPT-2's byte ↔ character table, which the ByteLevel pre-tokenizer and decoder use: printable
 /// bytes stand for themselves, the others are shifted to U+0100 and up.
 pub(crate) fn byte_level_chars() -> [char; 256] {
@@ -249,7 +199,7 @@ pub(crate) struct Encoder {
     /// Vocabulary id of each byte's byte-level character (`u32::MAX` when absent).
     byte_ids: [u32; 256],
     /// (left, right) → (rank, merged id); the rank of a pair listed twice is its last.
-    merges: PairTable,
+    merges: Fast<u64, (u32, u32)>,
     /// (left, right, merged) by rank (`u32::MAX` for ranks a later duplicate took over).
     by_rank: Vec<(u32, u32, u32)>,
     /// Every merge that uses a token ranks after every merge that makes it — true of merges
@@ -343,7 +293,7 @@ impl Encoder {
         });
         Ok(Self {
             byte_ids,
-            merges: PairTable::new(map.into_iter()),
+            merges: map,
             by_rank,
             monotone,
             whole,
@@ -353,7 +303,7 @@ impl Encoder {
     /// (rank, merged id) of the pair (a, b), if it merges.
     #[inline]
     fn lookup(&self, a: u32, b: u32) -> Option<(u32, u32)> {
-        self.merges.get(pack(a, b))
+        self.merges.get(&pack(a, b)).copied()
     }
 
     /// Appends the ids of the text `cps` (code points) to `out`.
