@@ -422,27 +422,9 @@ impl Encoder {
                 if cur.len == 0 || cur.next < 0 || cur.c != a || syms[cur.next as usize].c != b {
                     continue;
                 }
-                let right = syms[cur.next as usize];
-                syms[pos] = Sym {
-                    c: new,
-                    prev: cur.prev,
-                    next: right.next,
-                    len: cur.len + right.len,
-                };
-                syms[cur.next as usize].len = 0;
-                if right.next >= 0 {
-                    syms[right.next as usize].prev = pos as i32;
-                }
-                if cur.prev >= 0 {
-                    let p = cur.prev as usize;
-                    if let Some((rank, _)) = self.lookup(syms[p].c, new) {
-                        push(rank, p, heads, entries, pending);
-                    }
-                }
-                if right.next >= 0 {
-                    let n = syms[right.next as usize].c;
-                    if let Some((rank, _)) = self.lookup(new, n) {
-                        push(rank, pos, heads, entries, pending);
+                for (at, l, r) in merge_right(syms, pos, new).into_iter().flatten() {
+                    if let Some((rank, _)) = self.lookup(l, r) {
+                        push(rank, at, heads, entries, pending);
                     }
                 }
             }
@@ -480,32 +462,40 @@ impl Encoder {
             if self.lookup(cur.c, right.c).map(|m| m.1) != Some(new) {
                 continue;
             }
-            syms[pos] = Sym {
-                c: new,
-                prev: cur.prev,
-                next: right.next,
-                len: cur.len + right.len,
-            };
-            syms[cur.next as usize].len = 0;
-            if right.next >= 0 {
-                syms[right.next as usize].prev = pos as i32;
-            }
-            if cur.prev >= 0 {
-                let p = cur.prev as usize;
-                if let Some((rank, id)) = self.lookup(syms[p].c, new) {
-                    heap.push(Reverse((rank, p as u32, id)));
-                }
-            }
-            if right.next >= 0 {
-                let n = syms[right.next as usize].c;
-                if let Some((rank, id)) = self.lookup(new, n) {
-                    heap.push(Reverse((rank, pos as u32, id)));
+            for (at, l, r) in merge_right(syms, pos, new).into_iter().flatten() {
+                if let Some((rank, id)) = self.lookup(l, r) {
+                    heap.push(Reverse((rank, at as u32, id)));
                 }
             }
         }
         out.extend(syms[from..].iter().filter(|s| s.len != 0).map(|s| s.c));
         syms.truncate(from);
     }
+}
+
+/// Merges the symbol at `pos` with the next one of its word into `new`, and returns the pairs
+/// this forms — (left position, left id, right id) with the previous and with the following
+/// symbol, where there is one.
+fn merge_right(syms: &mut [Sym], pos: usize, new: u32) -> [Option<(usize, u32, u32)>; 2] {
+    let cur = syms[pos];
+    let right = syms[cur.next as usize];
+    syms[pos] = Sym {
+        c: new,
+        prev: cur.prev,
+        next: right.next,
+        len: cur.len + right.len,
+    };
+    syms[cur.next as usize].len = 0;
+    let before = (cur.prev >= 0).then(|| {
+        let p = cur.prev as usize;
+        (p, syms[p].c, new)
+    });
+    let after = (right.next >= 0).then(|| {
+        let n = right.next as usize;
+        syms[n].prev = pos as i32;
+        (pos, new, syms[n].c)
+    });
+    [before, after]
 }
 
 /// A trained BPE: tokens by id, and the merges in the order the trainer made them (a pair can
@@ -668,7 +658,7 @@ pub(crate) fn train<'a>(
         merges.push((a, b));
         changes.clear();
         for &i in &top.pos {
-            merge_word(
+            merge_pair_in_word(
                 &mut words[i as usize],
                 a,
                 b,
@@ -702,7 +692,7 @@ pub(crate) fn train<'a>(
 /// Merges every non-overlapping (a, b) of `word` left to right into `new`, reporting the pair
 /// count changes as the crate's `Word::merge` does (a new pair longer than `max_length`
 /// characters is merged but not counted).
-fn merge_word(
+fn merge_pair_in_word(
     word: &mut Vec<(u32, u32)>,
     a: u32,
     b: u32,
