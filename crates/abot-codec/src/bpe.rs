@@ -188,6 +188,11 @@ pub(crate) fn split(cps: &[u32], mut word: impl FnMut(usize, usize)) {
     }
 }
 
+/// A left symbol with more merges than this gets a dense row in the encoder's table…
+const DENSE_FROM: u32 = 8;
+/// …up to this many entries in all (4 MiB), the symbols with the most merges first.
+const DENSE_ENTRIES: usize = 1 << 19;
+
 /// Why a chunk's text cannot be encoded: a byte the vocabulary lacks (the crate would drop it).
 #[derive(Debug)]
 pub(crate) struct Unspellable;
@@ -196,10 +201,21 @@ pub(crate) struct Unspellable;
 /// `Word::merge_all` gives: repeatedly the pair of lowest rank, the leftmost among equals.
 #[derive(Clone)]
 pub(crate) struct Encoder {
-    /// Vocabulary id of each byte's byte-level character (`u32::MAX` when absent).
+    /// Symbol of each byte's byte-level character (`u32::MAX` when absent).
     byte_ids: [u32; 256],
-    /// (left, right) → (rank, merged id); the rank of a pair listed twice is its last.
-    merges: Fast<u64, (u32, u32)>,
+    /// The vocabulary's ids in increasing order. The encoder works on their indices here, so
+    /// that the merges can sit in one small table indexed by the left symbol.
+    ids: Vec<u32>,
+    /// Where the merges of left symbol `a` start in `pairs` (and `a + 1`'s, where they end).
+    first: Vec<u32>,
+    /// (right, rank, merged) of each merge, by left symbol, then right; the rank of a pair
+    /// listed twice is its last.
+    pairs: Vec<(u32, u32, u32)>,
+    /// Symbols that start many merges (the zero coefficient's character above all) have a
+    /// row of `dense` instead: per left symbol its row, or `u32::MAX`.
+    row: Vec<u32>,
+    /// (rank, merged) by right symbol, one row per such left symbol (`u32::MAX`: no merge).
+    dense: Vec<(u32, u32)>,
     /// (left, right, merged) by rank (`u32::MAX` for ranks a later duplicate took over).
     by_rank: Vec<(u32, u32, u32)>,
     /// Every merge that uses a token ranks after every merge that makes it — true of merges
@@ -223,6 +239,9 @@ struct Sym {
 pub(crate) struct Scratch {
     bytes: Vec<u8>,
     syms: Vec<Sym>,
+    runs: Vec<Run>,
+    /// The first run of each word (never absorbed: runs only join their left neighbour).
+    starts: Vec<u32>,
     heap: BinaryHeap<Reverse<(u32, u32, u32)>>,
     /// Per rank, the head of its list of positions in `entries` (`u32::MAX`: empty).
     heads: Vec<u32>,
@@ -241,10 +260,14 @@ impl Encoder {
         ignore_merges: bool,
     ) -> Result<Self, String> {
         let chars = byte_level_chars();
+        let mut ids: Vec<u32> = vocab.values().copied().collect();
+        ids.sort_unstable();
+        ids.dedup();
+        let index = |id: u32| ids.binary_search(&id).unwrap_or(usize::MAX) as u32;
         let mut byte_ids = [u32::MAX; 256];
         for (b, ch) in chars.iter().enumerate() {
             if let Some(&id) = vocab.get(&ch.to_string()) {
-                byte_ids[b] = id;
+                byte_ids[b] = index(id);
             }
         }
         let mut map = Fast::default();
@@ -253,7 +276,7 @@ impl Encoder {
             let id = |t: &str| {
                 vocab
                     .get(t)
-                    .copied()
+                    .map(|&id| index(id))
                     .ok_or_else(|| format!("merge token {t:?} is not in the vocabulary"))
             };
             let (a, b, m) = (id(a)?, id(b)?, id(&format!("{a}{b}"))?);
@@ -261,6 +284,33 @@ impl Encoder {
                 by_rank[old as usize] = (u32::MAX, u32::MAX, u32::MAX);
             }
             by_rank[rank] = (a, b, m);
+        }
+        let mut sorted: Vec<(u64, (u32, u32))> = map.iter().map(|(&p, &v)| (p, v)).collect();
+        sorted.sort_unstable_by_key(|&(p, _)| p);
+        let mut first = vec![0u32; ids.len() + 1];
+        for &(p, _) in &sorted {
+            first[unpack(p).0 as usize + 1] += 1;
+        }
+        for a in 0..ids.len() {
+            first[a + 1] += first[a];
+        }
+        let pairs: Vec<(u32, u32, u32)> = sorted
+            .iter()
+            .map(|&(p, (rank, m))| (unpack(p).1, rank, m))
+            .collect();
+        let n = ids.len();
+        let mut heavy: Vec<usize> = (0..n)
+            .filter(|&a| first[a + 1] - first[a] > DENSE_FROM)
+            .collect();
+        heavy.sort_by_key(|&a| Reverse(first[a + 1] - first[a]));
+        heavy.truncate(DENSE_ENTRIES / n.max(1));
+        let mut row = vec![u32::MAX; n];
+        let mut dense = vec![(u32::MAX, u32::MAX); heavy.len() * n];
+        for (r, &a) in heavy.iter().enumerate() {
+            row[a] = r as u32;
+            for &(b, rank, m) in &pairs[first[a] as usize..first[a + 1] as usize] {
+                dense[r * n + b as usize] = (rank, m);
+            }
         }
         // The latest rank that makes each token, against the earliest that uses it.
         let mut made: Fast<u32, u32> = Fast::default();
@@ -293,17 +343,35 @@ impl Encoder {
         });
         Ok(Self {
             byte_ids,
-            merges: map,
+            ids,
+            first,
+            pairs,
+            row,
+            dense,
             by_rank,
             monotone,
             whole,
         })
     }
 
-    /// (rank, merged id) of the pair (a, b), if it merges.
+    /// (rank, merged symbol) of the pair (a, b), if it merges.
     #[inline]
     fn lookup(&self, a: u32, b: u32) -> Option<(u32, u32)> {
-        self.merges.get(&pack(a, b)).copied()
+        let a = a as usize;
+        let row = self.row[a];
+        if row != u32::MAX {
+            let (rank, m) = self.dense[row as usize * self.ids.len() + b as usize];
+            return (rank != u32::MAX).then_some((rank, m));
+        }
+        let of_a = &self.pairs[self.first[a] as usize..self.first[a + 1] as usize];
+        let hit = if of_a.len() <= DENSE_FROM as usize {
+            of_a.iter().find(|p| p.0 == b)
+        } else {
+            of_a.binary_search_by_key(&b, |p| p.0)
+                .ok()
+                .map(|i| &of_a[i])
+        };
+        hit.map(|&(_, rank, m)| (rank, m))
     }
 
     /// Appends the ids of the text `cps` (code points) to `out`.
@@ -316,14 +384,20 @@ impl Encoder {
         let ranked = self.monotone && self.whole.is_none();
         let mut ok = true;
         scratch.syms.clear();
+        scratch.runs.clear();
+        scratch.starts.clear();
         split(cps, |s, e| {
             if !ok {
                 return;
             }
-            let syms_from = scratch.syms.len();
-            ok = self.push_word(&cps[s..e], scratch).is_ok();
-            if ok && !ranked {
-                self.merge_word(scratch, syms_from, out);
+            if ranked {
+                ok = self.push_runs(&cps[s..e], scratch).is_ok();
+            } else {
+                let from = scratch.syms.len();
+                ok = self.push_word(&cps[s..e], scratch).is_ok();
+                if ok {
+                    self.merge_word(scratch, from, out);
+                }
             }
         });
         if !ok {
@@ -331,7 +405,17 @@ impl Encoder {
         }
         if ranked {
             self.merge_ranked(scratch);
-            out.extend(scratch.syms.iter().filter(|s| s.len != 0).map(|s| s.c));
+            for &start in &scratch.starts {
+                let mut i = start as i32;
+                while i >= 0 {
+                    let run = scratch.runs[i as usize];
+                    out.extend(std::iter::repeat_n(
+                        self.ids[run.c as usize],
+                        run.n as usize,
+                    ));
+                    i = run.next;
+                }
+            }
         }
         Ok(())
     }
@@ -362,13 +446,56 @@ impl Encoder {
         Ok(())
     }
 
-    /// All words of a chunk at once, rank by rank. With monotone merges the crate's heap pops
-    /// ranks in increasing order (a merge only creates pairs of later rank), and within one rank
-    /// only a pair of two equal symbols can overlap itself, so only those need their positions
-    /// in order; words never interact, so doing them together changes nothing.
+    /// Appends a pre-token's bytes as one word of maximal runs of equal symbols.
+    fn push_runs(&self, cps: &[u32], scratch: &mut Scratch) -> Result<(), Unspellable> {
+        let Scratch { runs, starts, .. } = scratch;
+        let head = runs.len();
+        starts.push(head as u32);
+        let mut buf = [0; 4];
+        for &cp in cps {
+            // FAST's text is mostly ASCII: the zero coefficient and its neighbours.
+            let bytes = if cp < 0x80 {
+                buf[0] = cp as u8;
+                &buf[..1]
+            } else {
+                let ch = char::from_u32(cp).ok_or(Unspellable)?;
+                ch.encode_utf8(&mut buf).as_bytes()
+            };
+            for &b in bytes {
+                let c = self.byte_ids[usize::from(b)];
+                if c == u32::MAX {
+                    return Err(Unspellable);
+                }
+                let i = runs.len();
+                if i > head && runs[i - 1].c == c {
+                    runs[i - 1].n += 1;
+                    continue;
+                }
+                if i > head {
+                    runs[i - 1].next = i as i32;
+                }
+                let prev = if i > head { i as i32 - 1 } else { -1 };
+                runs.push(Run {
+                    c,
+                    n: 1,
+                    prev,
+                    next: -1,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// All words of a chunk at once, rank by rank, on runs of equal symbols. With monotone
+    /// merges the crate's heap pops ranks in increasing order (a merge only creates pairs of
+    /// later rank) and words never interact, so the words can go together, one rank at a time.
+    /// Within a rank, a pair of distinct symbols sits at a boundary between two runs and never
+    /// overlaps another; a pair of equal symbols merges a run of n of them left to right, into
+    /// ⌊n/2⌋ merged symbols and, for odd n, one left over. A long run of the zero coefficient
+    /// thus costs a few steps, not one per byte.
     fn merge_ranked(&self, scratch: &mut Scratch) {
         let Scratch {
-            syms,
+            runs,
             heads,
             entries,
             pending,
@@ -380,52 +507,67 @@ impl Encoder {
             *pending = vec![0; self.by_rank.len().div_ceil(64)];
         }
         entries.clear();
-        let push = |rank: u32,
-                    pos: usize,
-                    heads: &mut [u32],
-                    entries: &mut Vec<(u32, u32)>,
-                    pending: &mut [u64]| {
-            let r = rank as usize;
-            entries.push((pos as u32, heads[r]));
-            heads[r] = entries.len() as u32 - 1;
-            pending[r / 64] |= 1 << (r % 64);
+        let mut queue = Queue {
+            merges: self,
+            heads,
+            entries,
+            pending,
         };
-        for i in 0..syms.len() {
-            if syms[i].next >= 0 {
-                if let Some((rank, _)) = self.lookup(syms[i].c, syms[i + 1].c) {
-                    push(rank, i, heads, entries, pending);
-                }
-            }
+        for i in 0..runs.len() {
+            queue.within(runs, i);
+            queue.after(runs, i);
         }
         let mut word = 0;
-        while word < pending.len() {
-            let bits = pending[word];
+        while word < queue.pending.len() {
+            let bits = queue.pending[word];
             if bits == 0 {
                 word += 1;
                 continue;
             }
             let r = word * 64 + bits.trailing_zeros() as usize;
-            pending[word] &= bits - 1;
+            queue.pending[word] &= bits - 1;
             let (a, b, new) = self.by_rank[r];
             same.clear();
-            let mut e = std::mem::replace(&mut heads[r], u32::MAX);
+            let mut e = std::mem::replace(&mut queue.heads[r], u32::MAX);
             while e != u32::MAX {
-                same.push(entries[e as usize].0);
-                e = entries[e as usize].1;
-            }
-            if a == b {
-                same.sort_unstable();
+                same.push(queue.entries[e as usize].0);
+                e = queue.entries[e as usize].1;
             }
             for &pos in same.iter() {
                 let pos = pos as usize;
-                let cur = syms[pos];
-                if cur.len == 0 || cur.next < 0 || cur.c != a || syms[cur.next as usize].c != b {
-                    continue;
-                }
-                for (at, l, r) in merge_right(syms, pos, new).into_iter().flatten() {
-                    if let Some((rank, _)) = self.lookup(l, r) {
-                        push(rank, at, heads, entries, pending);
+                let run = runs[pos];
+                if a == b {
+                    if run.c != a || run.n < 2 {
+                        continue;
                     }
+                    runs[pos].c = new;
+                    runs[pos].n = run.n / 2;
+                    if run.n % 2 == 1 {
+                        let j = insert_after(runs, pos, a);
+                        queue.after(runs, j);
+                    }
+                    queue.settle(runs, pos);
+                } else {
+                    if run.n == 0 || run.c != a || run.next < 0 {
+                        continue;
+                    }
+                    let q = run.next as usize;
+                    if runs[q].c != b {
+                        continue;
+                    }
+                    let x = if run.n == 1 {
+                        runs[pos].c = new;
+                        pos
+                    } else {
+                        runs[pos].n -= 1;
+                        insert_after(runs, pos, new)
+                    };
+                    if runs[q].n == 1 {
+                        unlink(runs, q);
+                    } else {
+                        runs[q].n -= 1;
+                    }
+                    queue.settle(runs, x);
                 }
             }
         }
@@ -468,7 +610,12 @@ impl Encoder {
                 }
             }
         }
-        out.extend(syms[from..].iter().filter(|s| s.len != 0).map(|s| s.c));
+        out.extend(
+            syms[from..]
+                .iter()
+                .filter(|s| s.len != 0)
+                .map(|s| self.ids[s.c as usize]),
+        );
         syms.truncate(from);
     }
 }
@@ -496,6 +643,104 @@ fn merge_right(syms: &mut [Sym], pos: usize, new: u32) -> [Option<(usize, u32, u
         (pos, new, syms[n].c)
     });
     [before, after]
+}
+
+/// A run of `n` equal symbols of one word (`n == 0`: absorbed into its left neighbour);
+/// `prev` and `next` link the runs of a word, −1 at its ends.
+#[derive(Clone, Copy)]
+struct Run {
+    c: u32,
+    n: u32,
+    prev: i32,
+    next: i32,
+}
+
+/// Inserts a run of one `c` after `pos` and returns its index.
+fn insert_after(runs: &mut Vec<Run>, pos: usize, c: u32) -> usize {
+    let j = runs.len();
+    let next = runs[pos].next;
+    runs.push(Run {
+        c,
+        n: 1,
+        prev: pos as i32,
+        next,
+    });
+    runs[pos].next = j as i32;
+    if next >= 0 {
+        runs[next as usize].prev = j as i32;
+    }
+    j
+}
+
+/// Takes run `i` out of its word's list (its symbols were merged or absorbed).
+fn unlink(runs: &mut [Run], i: usize) {
+    let Run { prev, next, .. } = runs[i];
+    if prev >= 0 {
+        runs[prev as usize].next = next;
+    }
+    if next >= 0 {
+        runs[next as usize].prev = prev;
+    }
+    runs[i].n = 0;
+}
+
+/// The pending pairs of `merge_ranked`: per rank, a list of run positions. An entry only says
+/// where to look; it is checked against the runs when its rank comes up.
+struct Queue<'a> {
+    merges: &'a Encoder,
+    heads: &'a mut [u32],
+    entries: &'a mut Vec<(u32, u32)>,
+    pending: &'a mut [u64],
+}
+
+impl Queue<'_> {
+    fn push(&mut self, a: u32, b: u32, pos: usize) {
+        if let Some((rank, _)) = self.merges.lookup(a, b) {
+            let r = rank as usize;
+            self.entries.push((pos as u32, self.heads[r]));
+            self.heads[r] = self.entries.len() as u32 - 1;
+            self.pending[r / 64] |= 1 << (r % 64);
+        }
+    }
+
+    /// The pair inside run `i`, if it holds two or more symbols.
+    fn within(&mut self, runs: &[Run], i: usize) {
+        if runs[i].n >= 2 {
+            self.push(runs[i].c, runs[i].c, i);
+        }
+    }
+
+    /// The pair across the boundary after run `i`.
+    fn after(&mut self, runs: &[Run], i: usize) {
+        if runs[i].next >= 0 {
+            self.push(runs[i].c, runs[runs[i].next as usize].c, i);
+        }
+    }
+
+    /// Run `x` has just changed: it joins a neighbour holding the same symbol (runs stay
+    /// maximal, so a pair of equal symbols is always inside one run), and the pairs around it
+    /// are queued.
+    fn settle(&mut self, runs: &mut [Run], x: usize) {
+        let mut s = x;
+        let prev = runs[x].prev;
+        if prev >= 0 {
+            let p = prev as usize;
+            if runs[p].c == runs[x].c {
+                runs[p].n += runs[x].n;
+                unlink(runs, x);
+                s = p;
+            } else {
+                self.after(runs, p);
+            }
+        }
+        let next = runs[s].next;
+        if next >= 0 && runs[next as usize].c == runs[s].c {
+            runs[s].n += runs[next as usize].n;
+            unlink(runs, next as usize);
+        }
+        self.within(runs, s);
+        self.after(runs, s);
+    }
 }
 
 /// A trained BPE: tokens by id, and the merges in the order the trainer made them (a pair can
@@ -930,6 +1175,98 @@ mod tests {
                 let mut ids = Vec::new();
                 encoder.encode(t, &mut scratch, &mut ids).unwrap();
                 assert_eq!(ids, expect.get_ids(), "band {band}");
+            }
+        }
+    }
+
+    /// Texts of a few symbols in long runs, where the run-length merge does its work.
+    fn runs_text(state: &mut u64, alphabet: &[u32]) -> Vec<u32> {
+        let mut t = Vec::new();
+        for _ in 0..1 + lcg(state) % 30 {
+            let c = alphabet[lcg(state) as usize % alphabet.len()];
+            let n = 1 + lcg(state) as usize % [3, 40, 200][lcg(state) as usize % 3];
+            t.extend(std::iter::repeat_n(c, n));
+        }
+        t
+    }
+
+    #[test]
+    fn runs_merge_as_the_crate_does() {
+        let mut state = 21;
+        // Trained merges, with words of one letter class and words broken by punctuation.
+        for (alphabet, vocab) in [(&[0x61u32, 0x62, 0x63][..], 80), (&[0x57, 0x58, 0x5B], 300)] {
+            let texts: Vec<Vec<u32>> = (0..300).map(|_| runs_text(&mut state, alphabet)).collect();
+            let strings: Vec<String> = texts.iter().map(|t| as_string(t)).collect();
+            let tok = crate_fit(&strings, 0x80, vocab);
+            let encoder = Encoder::new(&tok.get_vocab(false), &merges_of(&tok), false).unwrap();
+            assert!(encoder.monotone);
+            let mut scratch = Scratch::default();
+            for _ in 0..500 {
+                let t = runs_text(&mut state, alphabet);
+                let expect = tok.encode_fast(as_string(&t).as_str(), false).unwrap();
+                let mut ids = Vec::new();
+                encoder.encode(&t, &mut scratch, &mut ids).unwrap();
+                assert_eq!(ids, expect.get_ids(), "{:?}", as_string(&t));
+            }
+        }
+        // Hand-made monotone merges: one token made from two different pairs, and a merge
+        // whose pairs are queued right to left, so that merging puts a symbol next to a run of
+        // the same symbol on either side.
+        let sets: [(&[&str], &[(&str, &str)], &[u32]); 2] = [
+            (
+                &[
+                    "a", "b", "aa", "aaa", "aaaa", "ab", "baa", "aaaab", "aaab", "bb",
+                ],
+                &[
+                    ("a", "a"),
+                    ("b", "b"),
+                    ("a", "b"),
+                    ("aa", "a"),
+                    ("a", "aa"),
+                    ("b", "aa"),
+                    ("aa", "ab"),
+                    ("aaa", "b"),
+                    ("aaa", "a"),
+                    ("aa", "aa"),
+                    ("aaaa", "b"),
+                ],
+                &[0x61, 0x62],
+            ),
+            (
+                &["a", "d", "e", "de", "ade", "adeade", "ee"],
+                &[("d", "e"), ("a", "de"), ("ade", "ade"), ("e", "e")],
+                &[0x61, 0x64, 0x65],
+            ),
+        ];
+        for (tokens, merges, alphabet) in sets {
+            let vocab: HashMap<String, u32> = tokens
+                .iter()
+                .enumerate()
+                .map(|(i, t)| ((*t).to_owned(), i as u32))
+                .collect();
+            let merges: Vec<(String, String)> = merges
+                .iter()
+                .map(|(a, b)| ((*a).to_owned(), (*b).to_owned()))
+                .collect();
+            let json = serde_json::json!({"type": "BPE", "vocab": vocab, "merges": merges});
+            let mut tok = Tokenizer::new(serde_json::from_str::<BPE>(&json.to_string()).unwrap());
+            tok.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
+            let encoder = Encoder::new(&vocab, &merges, false).unwrap();
+            assert!(encoder.monotone);
+            let mut scratch = Scratch::default();
+            let mut texts: Vec<Vec<u32>> =
+                (0..3000).map(|_| runs_text(&mut state, alphabet)).collect();
+            // And short runs, where merged neighbours meet.
+            texts.extend((0..3000).map(|_| {
+                (0..1 + lcg(&mut state) % 40)
+                    .map(|_| alphabet[lcg(&mut state) as usize % alphabet.len()])
+                    .collect()
+            }));
+            for t in texts {
+                let expect = tok.encode_fast(as_string(&t).as_str(), false).unwrap();
+                let mut ids = Vec::new();
+                encoder.encode(&t, &mut scratch, &mut ids).unwrap();
+                assert_eq!(ids, expect.get_ids(), "{:?}", as_string(&t));
             }
         }
     }

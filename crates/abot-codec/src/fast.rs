@@ -47,6 +47,14 @@ fn map_chunks<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
     map_chunks_with(n, |(): &mut (), i| f(i))
 }
 
+/// What one thread reuses across the chunks it encodes.
+#[derive(Default)]
+struct EncodeScratch {
+    bpe: Scratch,
+    coeffs: Vec<f64>,
+    cps: Vec<u32>,
+}
+
 /// [`map_chunks`] with scratch buffers `S` reused across the chunks one thread handles.
 fn map_chunks_with<S: Default, T: Send>(n: usize, f: impl Fn(&mut S, usize) -> T + Sync) -> Vec<T> {
     if n >= PAR_MIN_CHUNKS && abot_kinematics::parallel::parallelism() {
@@ -370,13 +378,22 @@ impl FastTokenizer {
         let (t, d) = (time_horizon, action_dim);
         let n = check_dims("chunks", chunks.len(), t, d)?;
         let dct = Dct::new(t);
-        first_error(map_chunks_with(n, |scratch: &mut Scratch, i| {
-            let coeffs = quantised(&dct, &chunks[i * t * d..(i + 1) * t * d], i, d, self.scale)?;
+        first_error(map_chunks_with(n, |scratch: &mut EncodeScratch, i| {
+            let x = &chunks[i * t * d..(i + 1) * t * d];
+            let mut ids = Vec::with_capacity(t * d / 4);
+            if self.text(&dct, x, d, scratch) {
+                let EncodeScratch { bpe, cps, .. } = scratch;
+                if self.encoder.encode(cps, bpe, &mut ids).is_ok() {
+                    return Ok(ids);
+                }
+            }
+            // Something is wrong with this chunk: the checked steps say what.
+            let coeffs = quantised(&dct, x, i, d, self.scale)?;
             let cps = code_points(&coeffs, self.min_token)
                 .map_err(|(j, v)| bad_code_point(i, j, d, v))?;
-            let mut ids = Vec::with_capacity(cps.len() / 2);
+            ids.clear();
             self.encoder
-                .encode(&cps, scratch, &mut ids)
+                .encode(&cps, &mut scratch.bpe, &mut ids)
                 .map_err(|bpe::Unspellable| self.unspellable(i, d, &coeffs))?;
             Ok(ids)
         }))
@@ -491,6 +508,28 @@ impl FastTokenizer {
             *c = (i64::from(u32::from(ch)) + self.min_token) as f64 / self.scale;
         }
         dct.inverse(&coeffs, d, out);
+    }
+
+    /// The code points of chunk `x` into `scratch.cps`, in one pass without the checks'
+    /// messages: `false` for a chunk that [`quantised`] or [`code_points`] would reject.
+    fn text(&self, dct: &Dct, x: &[f64], d: usize, scratch: &mut EncodeScratch) -> bool {
+        const EXACT: f64 = 9_007_199_254_740_992.0; // 2^53, as in `quantised`
+        scratch.coeffs.resize(x.len(), 0.0);
+        dct.forward(x, d, &mut scratch.coeffs);
+        scratch.cps.clear();
+        for &c in &scratch.coeffs {
+            let r = round_half_even(c * self.scale);
+            // Also false for NaN, which is what non-finite input becomes.
+            if !(r.abs() <= EXACT) {
+                return false;
+            }
+            let cp = (r as i64).saturating_sub(self.min_token).max(0);
+            if !(cp < 0xD800 || (0xE000..=0x10_FFFF).contains(&cp)) {
+                return false;
+            }
+            scratch.cps.push(cp as u32);
+        }
+        true
     }
 
     fn unspellable(&self, chunk: usize, d: usize, coeffs: &[i64]) -> CodecError {

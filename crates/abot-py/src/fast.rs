@@ -113,6 +113,19 @@ fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<Vec<Vec<i64>
 #[pyclass(frozen, module = "abot_core.fast")]
 pub struct FastTokenizer {
     inner: CoreFast,
+    /// The Python int of every id, made once: building encode's lists then takes a reference
+    /// per token instead of allocating an int object (most ids are above CPython's small-int
+    /// cache), the part of encode that runs with the GIL held.
+    ints: Vec<Py<PyInt>>,
+}
+
+impl FastTokenizer {
+    fn new(py: Python<'_>, inner: CoreFast) -> PyResult<Self> {
+        let ints = (0..inner.bpe_vocab_size())
+            .map(|i| Ok(i.into_pyobject(py)?.unbind()))
+            .collect::<PyResult<_>>()?;
+        Ok(Self { inner, ints })
+    }
 }
 
 #[pymethods]
@@ -141,16 +154,24 @@ impl FastTokenizer {
         let inner = py
             .detach(|| CoreFast::fit(&values, t, d, scale, vocab))
             .map_err(codec_to_py)?;
-        Ok(Self { inner })
+        Self::new(py, inner)
     }
 
     /// Token ids of each chunk of `chunks` (N, T, D) or of one chunk (T, D).
-    fn encode(&self, py: Python<'_>, chunks: &Bound<'_, PyAny>) -> PyResult<Vec<Vec<u32>>> {
+    fn encode<'py>(
+        &self,
+        py: Python<'py>,
+        chunks: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyList>> {
         let x = Input::extract("chunks", chunks)?;
         let (t, d) = chunk_shape(&x, true)?;
         let values = x.values()?;
-        py.detach(|| self.inner.encode(&values, t, d))
-            .map_err(codec_to_py)
+        let rows = py
+            .detach(|| self.inner.encode(&values, t, d))
+            .map_err(codec_to_py)?;
+        let row =
+            |ids: Vec<u32>| PyList::new(py, ids.iter().map(|&i| self.ints[i as usize].bind(py)));
+        PyList::new(py, rows.into_iter().map(row).collect::<PyResult<Vec<_>>>()?)
     }
 
     /// Actions (N, T, D) float64 from token ids; `strict=False` also returns `valid` (N,).
@@ -194,7 +215,7 @@ impl FastTokenizer {
     fn load(py: Python<'_>, directory: &Bound<'_, PyAny>) -> PyResult<Self> {
         let dir = path_arg("directory", directory)?;
         let inner = py.detach(|| CoreFast::load(&dir)).map_err(codec_to_py)?;
-        Ok(Self { inner })
+        Self::new(py, inner)
     }
 
     /// The factor applied to DCT coefficients before rounding.
@@ -240,10 +261,8 @@ impl FastTokenizer {
     }
 
     #[staticmethod]
-    fn _from_state(state: &str) -> PyResult<Self> {
-        Ok(Self {
-            inner: CoreFast::from_state(state).map_err(codec_to_py)?,
-        })
+    fn _from_state(py: Python<'_>, state: &str) -> PyResult<Self> {
+        Self::new(py, CoreFast::from_state(state).map_err(codec_to_py)?)
     }
 
     fn __repr__(&self) -> String {
