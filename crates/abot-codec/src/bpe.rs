@@ -1179,10 +1179,13 @@ mod tests {
         }
     }
 
+    /// Tokens, merges in rank order, and the code points to write texts with.
+    type HandMade<'a> = (&'a [&'a str], &'a [(&'a str, &'a str)], &'a [u32]);
+
     /// Texts of a few symbols in long runs, where the run-length merge does its work.
     fn runs_text(state: &mut u64, alphabet: &[u32]) -> Vec<u32> {
         let mut t = Vec::new();
-        for _ in 0..1 + lcg(state) % 30 {
+        for _ in 0..=lcg(state) % 30 {
             let c = alphabet[lcg(state) as usize % alphabet.len()];
             let n = 1 + lcg(state) as usize % [3, 40, 200][lcg(state) as usize % 3];
             t.extend(std::iter::repeat_n(c, n));
@@ -1212,7 +1215,7 @@ mod tests {
         // Hand-made monotone merges: one token made from two different pairs, and a merge
         // whose pairs are queued right to left, so that merging puts a symbol next to a run of
         // the same symbol on either side.
-        let sets: [(&[&str], &[(&str, &str)], &[u32]); 2] = [
+        let sets: [HandMade; 2] = [
             (
                 &[
                     "a", "b", "aa", "aaa", "aaaa", "ab", "baa", "aaaab", "aaab", "bb",
@@ -1258,7 +1261,7 @@ mod tests {
                 (0..3000).map(|_| runs_text(&mut state, alphabet)).collect();
             // And short runs, where merged neighbours meet.
             texts.extend((0..3000).map(|_| {
-                (0..1 + lcg(&mut state) % 40)
+                (0..=lcg(&mut state) % 40)
                     .map(|_| alphabet[lcg(&mut state) as usize % alphabet.len()])
                     .collect()
             }));

@@ -519,8 +519,8 @@ impl FastTokenizer {
         scratch.cps.clear();
         for &c in &scratch.coeffs {
             let r = round_half_even(c * self.scale);
-            // Also false for NaN, which is what non-finite input becomes.
-            if !(r.abs() <= EXACT) {
+            // NaN is what non-finite input becomes.
+            if r.is_nan() || r.abs() > EXACT {
                 return false;
             }
             let cp = (r as i64).saturating_sub(self.min_token).max(0);
