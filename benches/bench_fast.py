@@ -19,6 +19,10 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+# Neither side calls BLAS (scipy.fft is pocketfft), but idle OpenBLAS workers that numpy starts
+# spin after any BLAS call and take a core from the tokenizer's threads on a 2-core machine.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 from fast_reference import ReferenceFast, synthetic_chunks  # noqa: E402
@@ -92,7 +96,8 @@ def main() -> None:
     print(
         f"FAST tokenizer, batch of {args.n} chunks, best of {args.repeat}; "
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}\n"
+        f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}, "
+        f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}\n"
     )
     print("\n".join(lines))
 

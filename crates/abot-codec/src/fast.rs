@@ -159,22 +159,53 @@ impl Dct {
     /// into a contiguous buffer (the inner loop then vectorises).
     fn inverse(&self, c: &[f64], d: usize, out: &mut [f64]) {
         let n = self.n;
+        // cos(πk(2(n−1−i)+1)/2n) = (−1)^k cos(πk(2i+1)/2n): the even and the odd k summed
+        // over the first half of the times give both halves.
+        let h = n.div_ceil(2);
         let s0 = (1.0 / n as f64).sqrt();
-        let mut col = vec![0.0; n];
+        let mut even = vec![0.0; h];
+        let mut odd = vec![0.0; h];
+        // Most quantised coefficients are zero, in no fixed pattern: the non-zero ones of a
+        // column are gathered without a branch per coefficient, then spread over time.
+        let mut terms = vec![(0, 0.0); n + 1];
         for j in 0..d {
-            col.fill(0.0);
-            for k in 0..n {
-                let v = c[k * d + j];
-                if v == 0.0 {
-                    continue;
+            let mut gather = |from: usize, at: usize| {
+                let mut end = at;
+                for k in (from..n).step_by(2) {
+                    let v = c[k * d + j] * if k == 0 { s0 } else { self.ortho };
+                    terms[end] = (k, v);
+                    end += usize::from(v != 0.0);
                 }
-                let v = v * if k == 0 { s0 } else { self.ortho };
-                for (o, &b) in col.iter_mut().zip(&self.cos[k * n..(k + 1) * n]) {
-                    *o += b * v;
+                end
+            };
+            let (ne, no) = (gather(0, 0), gather(1, h));
+            for (sum, terms) in [(&mut even, &terms[..ne]), (&mut odd, &terms[h..no])] {
+                sum.fill(0.0);
+                // Four terms per pass over the sum, added in the same order as one by one:
+                // a quarter of the loads and stores of the sum.
+                let mut quads = terms.chunks_exact(4);
+                for q in &mut quads {
+                    let row = |t: usize| &self.cos[q[t].0 * n..q[t].0 * n + h];
+                    let (b0, b1, b2, b3) = (row(0), row(1), row(2), row(3));
+                    let (v0, v1, v2, v3) = (q[0].1, q[1].1, q[2].1, q[3].1);
+                    let rows = b0.iter().zip(b1).zip(b2).zip(b3);
+                    for (o, (((&c0, &c1), &c2), &c3)) in sum.iter_mut().zip(rows) {
+                        *o = *o + c0 * v0 + c1 * v1 + c2 * v2 + c3 * v3;
+                    }
+                }
+                for &(k, v) in quads.remainder() {
+                    for (o, &b) in sum.iter_mut().zip(&self.cos[k * n..k * n + h]) {
+                        *o += b * v;
+                    }
                 }
             }
-            for (i, &v) in col.iter().enumerate() {
-                out[i * d + j] = v;
+            for i in 0..h {
+                out[i * d + j] = even[i] + odd[i];
+                out[(n - 1 - i) * d + j] = even[i] - odd[i];
+            }
+            if n % 2 == 1 {
+                // The middle time is its own mirror, where every odd cosine is zero.
+                out[(h - 1) * d + j] = even[h - 1];
             }
         }
     }
@@ -264,6 +295,8 @@ pub struct FastTokenizer {
     bpe: Tokenizer,
     encoder: Encoder,
     pieces: Vec<Option<Box<[u8]>>>,
+    /// The first 8 bytes of each piece, zero-padded.
+    heads: Vec<[u8; 8]>,
 }
 
 impl fmt::Debug for FastTokenizer {
@@ -351,6 +384,17 @@ impl FastTokenizer {
     ) -> Result<Self> {
         let encoder = encoder_of(&bpe)?;
         let pieces = piece_table(&bpe);
+        let heads = pieces
+            .iter()
+            .map(|p| {
+                let mut head = [0; 8];
+                if let Some(p) = p {
+                    let k = p.len().min(8);
+                    head[..k].copy_from_slice(&p[..k]);
+                }
+                head
+            })
+            .collect();
         Ok(Self {
             scale,
             vocab_size,
@@ -360,6 +404,7 @@ impl FastTokenizer {
             bpe,
             encoder,
             pieces,
+            heads,
         })
     }
 
@@ -442,33 +487,63 @@ impl FastTokenizer {
         self.pieces.get(idx)?.as_deref()
     }
 
-    fn decode_one(&self, ids: &[i64], dct: &Dct, d: usize, out: &mut [f64]) -> Result<(), Fault> {
-        let mut bytes = Vec::with_capacity(ids.len() * 4);
-        let mut ends = Vec::with_capacity(ids.len());
+    /// The pieces of `ids`, concatenated; `Err(j)` at the first id without one, unless `skip`
+    /// drops those.
+    fn bytes_of(&self, ids: &[i64], skip: bool) -> std::result::Result<Vec<u8>, usize> {
+        let mut total = 0;
         for (j, &id) in ids.iter().enumerate() {
-            let piece = self.piece(id).ok_or_else(|| {
-                Fault(if id < 0 {
-                    format!("id {id} at position {j} is negative")
-                } else {
-                    format!(
-                        "id {id} at position {j} is outside the vocabulary (0..{})",
-                        self.pieces.len()
-                    )
-                })
-            })?;
-            bytes.extend_from_slice(piece);
-            ends.push(bytes.len());
+            match self.piece(id) {
+                Some(p) => total += p.len(),
+                None if skip => {}
+                None => return Err(j),
+            }
         }
+        let mut bytes = vec![0; total + 8];
+        let mut pos = 0;
+        for &id in ids {
+            let Some(p) = self.piece(id) else { continue };
+            if p.len() <= 8 {
+                // One 8-byte store instead of a memcpy call per token; the next piece
+                // overwrites whatever lies past this one's end.
+                bytes[pos..pos + 8].copy_from_slice(&self.heads[id as usize]);
+            } else {
+                bytes[pos..pos + p.len()].copy_from_slice(p);
+            }
+            pos += p.len();
+        }
+        bytes.truncate(total);
+        Ok(bytes)
+    }
+
+    fn decode_one(&self, ids: &[i64], dct: &Dct, d: usize, out: &mut [f64]) -> Result<(), Fault> {
+        let bytes = self.bytes_of(ids, false).map_err(|j| {
+            let id = ids[j];
+            Fault(if id < 0 {
+                format!("id {id} at position {j} is negative")
+            } else {
+                format!(
+                    "id {id} at position {j} is outside the vocabulary (0..{})",
+                    self.pieces.len()
+                )
+            })
+        })?;
         let text = std::str::from_utf8(&bytes).map_err(|e| {
             let at = e.valid_up_to();
-            let j = ends.partition_point(|&end| end <= at);
+            let mut end = 0;
+            let j = ids
+                .iter()
+                .position(|&id| {
+                    end += self.piece(id).map_or(0, <[u8]>::len);
+                    end > at
+                })
+                .unwrap_or(ids.len());
             Fault(format!(
                 "the bytes of the tokens from position {j} on are not valid UTF-8 (byte {at} of \
                  {}); a token was lost, reordered or corrupted",
                 bytes.len()
             ))
         })?;
-        let found = text.chars().count();
+        let found = self.reconstruct(text.chars(), dct, d, out);
         if found != out.len() {
             return Err(Fault(format!(
                 "decodes to {found} coefficients, expected T·D = {}·{d} = {}",
@@ -476,38 +551,40 @@ impl FastTokenizer {
                 out.len()
             )));
         }
-        self.reconstruct(text.chars(), dct, d, out);
         Ok(())
     }
 
     fn decode_lossy(&self, ids: &[i64], dct: &Dct, d: usize, out: &mut [f64]) -> bool {
-        let mut clean = true;
-        let mut bytes = Vec::with_capacity(ids.len() * 4);
-        for &id in ids {
-            match self.piece(id) {
-                Some(p) => bytes.extend_from_slice(p),
-                None => clean = false,
-            }
-        }
-        let mut chars = Vec::with_capacity(out.len());
-        for chunk in bytes.utf8_chunks() {
-            chars.extend(chunk.valid().chars());
-            clean &= chunk.invalid().is_empty();
-        }
-        clean &= chars.len() == out.len();
-        chars.truncate(out.len());
-        self.reconstruct(chars.into_iter(), dct, d, out);
-        clean
+        let known = ids.iter().all(|&id| self.piece(id).is_some());
+        let Ok(bytes) = self.bytes_of(ids, true) else {
+            unreachable!("skipping never fails")
+        };
+        let utf8 = bytes.utf8_chunks().all(|c| c.invalid().is_empty());
+        let chars = bytes.utf8_chunks().flat_map(|c| c.valid().chars());
+        let found = self.reconstruct(chars, dct, d, out);
+        known && utf8 && found == out.len()
     }
 
-    /// Coefficient characters (missing ones are zero) → actions, as the reference: add
-    /// `min_token`, divide by `scale`, inverse DCT.
-    fn reconstruct(&self, chars: impl Iterator<Item = char>, dct: &Dct, d: usize, out: &mut [f64]) {
+    /// Coefficient characters (missing ones are zero, extra ones ignored) → actions, as the
+    /// reference: add `min_token`, divide by `scale`, inverse DCT. Returns how many characters
+    /// there were.
+    fn reconstruct(
+        &self,
+        chars: impl Iterator<Item = char>,
+        dct: &Dct,
+        d: usize,
+        out: &mut [f64],
+    ) -> usize {
         let mut coeffs = vec![0.0; out.len()];
-        for (c, ch) in coeffs.iter_mut().zip(chars) {
-            *c = (i64::from(u32::from(ch)) + self.min_token) as f64 / self.scale;
+        let mut found = 0;
+        for ch in chars {
+            if let Some(c) = coeffs.get_mut(found) {
+                *c = (i64::from(u32::from(ch)) + self.min_token) as f64 / self.scale;
+            }
+            found += 1;
         }
         dct.inverse(&coeffs, d, out);
+        found
     }
 
     /// The code points of chunk `x` into `scratch.cps`, in one pass without the checks'

@@ -47,66 +47,73 @@ fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<Vec<Vec<i64>
     if obj.is_instance_of::<PyString>() || obj.is_instance_of::<PyBytes>() {
         return Err(not_rows());
     }
-    let mut rows = Vec::new();
+    let mut rows = Vec::with_capacity(obj.len().unwrap_or(0));
     for (i, row) in obj.try_iter().map_err(|_| not_rows())?.enumerate() {
         let row = row?;
         if row.is_instance_of::<PyString>() || row.is_instance_of::<PyBytes>() {
             return Err(not_rows());
         }
+        let mut ids = Vec::with_capacity(row.len().unwrap_or(0));
         // Lists (what encode returns) are read directly; any other iterable goes through
         // the iterator protocol.
-        let items: Box<dyn Iterator<Item = PyResult<Bound<'_, PyAny>>>> =
-            if let Ok(list) = row.cast::<PyList>() {
-                Box::new(list.iter().map(Ok))
-            } else {
-                Box::new(row.try_iter().map_err(|_| {
-                    type_error(
-                        "tokens",
-                        format!(
-                            "tokens[{i}] must be a list of ints, got {}",
-                            row.get_type()
-                                .name()
-                                .map_or_else(|_| "?".into(), |n| n.to_string())
-                        ),
-                    )
-                })?)
-            };
-        let mut ids = Vec::new();
-        for (j, item) in items.enumerate() {
-            let item = item?;
-            // bool is an int subclass in Python; True as token id 1 is a bug, not an id.
-            if item.is_instance_of::<PyBool>() {
-                return Err(type_error(
-                    "tokens",
-                    format!("tokens[{i}][{j}] must be an int token id, got bool"),
-                ));
+        if let Ok(list) = row.cast::<PyList>() {
+            for (j, item) in list.iter().enumerate() {
+                ids.push(token_id(&item, i, j, strict)?);
             }
-            match item.extract::<i64>() {
-                Ok(v) => ids.push(v),
-                Err(_) if item.is_instance_of::<PyInt>() => {
-                    if strict {
-                        return Err(AbotError::new_err(format!(
-                            "tokens[{i}]: id {item} at position {j} is outside the vocabulary"
-                        )));
-                    }
-                    ids.push(i64::MIN);
-                }
-                Err(_) => {
-                    return Err(type_error(
-                        "tokens",
-                        format!(
-                            "tokens[{i}][{j}] must be an int, got {}",
-                            item.get_type()
-                                .name()
-                                .map_or_else(|_| "?".into(), |n| n.to_string())
-                        ),
-                    ))
-                }
+        } else {
+            let items = row.try_iter().map_err(|_| {
+                type_error(
+                    "tokens",
+                    format!(
+                        "tokens[{i}] must be a list of ints, got {}",
+                        type_name(&row)
+                    ),
+                )
+            })?;
+            for (j, item) in items.enumerate() {
+                ids.push(token_id(&item?, i, j, strict)?);
             }
         }
         rows.push(ids);
     }
     Ok(rows)
+}
+
+fn type_name(obj: &Bound<'_, PyAny>) -> String {
+    obj.get_type()
+        .name()
+        .map_or_else(|_| "?".into(), |n| n.to_string())
+}
+
+/// `tokens[i][j]` as an id.
+fn token_id(item: &Bound<'_, PyAny>, i: usize, j: usize, strict: bool) -> PyResult<i64> {
+    // An exact int (not bool, an int subclass: True as token id 1 is a bug, not an id).
+    if item.is_exact_instance_of::<PyInt>() {
+        if let Ok(v) = item.extract::<i64>() {
+            return Ok(v);
+        }
+    } else if item.is_instance_of::<PyBool>() {
+        return Err(type_error(
+            "tokens",
+            format!("tokens[{i}][{j}] must be an int token id, got bool"),
+        ));
+    }
+    match item.extract::<i64>() {
+        Ok(v) => Ok(v),
+        Err(_) if item.is_instance_of::<PyInt>() => {
+            if strict {
+                Err(AbotError::new_err(format!(
+                    "tokens[{i}]: id {item} at position {j} is outside the vocabulary"
+                )))
+            } else {
+                Ok(i64::MIN)
+            }
+        }
+        Err(_) => Err(type_error(
+            "tokens",
+            format!("tokens[{i}][{j}] must be an int, got {}", type_name(item)),
+        )),
+    }
 }
 
 /// The FAST action tokenizer (DCT + byte-level BPE), compatible with the reference processor.
