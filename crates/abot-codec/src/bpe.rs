@@ -189,7 +189,7 @@ pub(crate) fn split(cps: &[u32], mut word: impl FnMut(usize, usize)) {
 }
 
 /// A left symbol with more merges than this gets a dense row in the encoder's table…
-const DENSE_FROM: u32 = 8;
+const DENSE_FROM: u32 = 2;
 /// …up to this many entries in all (4 MiB), the symbols with the most merges first.
 const DENSE_ENTRIES: usize = 1 << 19;
 

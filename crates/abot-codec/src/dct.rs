@@ -31,6 +31,65 @@ const TI11: f64 = 0.951_056_516_295_153_5; // sin(2pi/5)
 const TR12: f64 = -0.809_016_994_374_947_5; // cos(4pi/5)
 const TI12: f64 = 0.587_785_252_292_473_1; // sin(4pi/5)
 
+const LANES: usize = 4;
+
+/// Four columns' values, operated on lane by lane (the compiler turns each operation into
+/// vector instructions; no operation mixes lanes, so each lane rounds exactly as scalar code).
+#[derive(Clone, Copy, Default)]
+struct X4([f64; LANES]);
+
+macro_rules! lanes {
+    ($a:expr, $b:expr, $op:tt) => {
+        X4([$a[0] $op $b[0], $a[1] $op $b[1], $a[2] $op $b[2], $a[3] $op $b[3]])
+    };
+}
+
+impl std::ops::Add for X4 {
+    type Output = X4;
+    #[inline]
+    fn add(self, o: X4) -> X4 {
+        lanes!(self.0, o.0, +)
+    }
+}
+
+impl std::ops::Sub for X4 {
+    type Output = X4;
+    #[inline]
+    fn sub(self, o: X4) -> X4 {
+        lanes!(self.0, o.0, -)
+    }
+}
+
+impl std::ops::Mul<f64> for X4 {
+    type Output = X4;
+    #[inline]
+    fn mul(self, s: f64) -> X4 {
+        lanes!(self.0, [s; LANES], *)
+    }
+}
+
+impl std::ops::Mul<X4> for f64 {
+    type Output = X4;
+    #[inline]
+    fn mul(self, v: X4) -> X4 {
+        lanes!([self; LANES], v.0, *)
+    }
+}
+
+impl std::ops::AddAssign for X4 {
+    #[inline]
+    fn add_assign(&mut self, o: X4) {
+        *self = *self + o;
+    }
+}
+
+impl std::ops::MulAssign<f64> for X4 {
+    #[inline]
+    fn mul_assign(&mut self, s: f64) {
+        *self = *self * s;
+    }
+}
+
 /// Plan for an orthonormal DCT-II of length `n`.
 pub struct Dct2 {
     n: usize,
@@ -63,21 +122,27 @@ impl Dct2 {
         let n = self.n;
         assert_eq!(x.len(), n * d, "input must hold n*d values");
         assert_eq!(out.len(), n * d, "output must hold n*d values");
-        let mut buf = vec![0.0; n];
-        let mut scratch = vec![0.0; n];
-        for col in 0..d {
+        let mut buf = vec![X4::default(); n];
+        let mut scratch = vec![X4::default(); n];
+        // Four columns at a time (the last group zero-padded): every operation is the same for
+        // each column, and lane by lane it is the same IEEE operation as on one column.
+        for col in (0..d).step_by(LANES) {
+            let width = LANES.min(d - col);
             for (i, b) in buf.iter_mut().enumerate() {
-                *b = x[i * d + col];
+                let row = &x[i * d + col..i * d + col + width];
+                *b = X4(std::array::from_fn(|l| row.get(l).copied().unwrap_or(0.0)));
             }
             self.transform(&mut buf, &mut scratch);
-            for (i, &b) in buf.iter().enumerate() {
-                out[i * d + col] = b;
+            for (i, b) in buf.iter().enumerate() {
+                for (o, &v) in out[i * d + col..i * d + col + width].iter_mut().zip(&b.0) {
+                    *o = v;
+                }
             }
         }
     }
 
     /// In-place DCT-II of one column (`T_dcst23::exec`, type 2, cosine, ortho).
-    fn transform(&self, c: &mut [f64], scratch: &mut [f64]) {
+    fn transform(&self, c: &mut [X4], scratch: &mut [X4]) {
         let n = self.n;
         let ns2 = n.div_ceil(2);
         let tw = &self.twiddle;
@@ -420,7 +485,7 @@ impl RealFftBackward {
     }
 
     /// Halfcomplex -> real, result scaled by `fct`, left in `c`.
-    fn exec(&self, c: &mut [f64], ch: &mut [f64], fct: f64) {
+    fn exec(&self, c: &mut [X4], ch: &mut [X4], fct: f64) {
         let n = self.n;
         if n == 1 {
             c[0] *= fct;
@@ -430,7 +495,7 @@ impl RealFftBackward {
         let mut l1 = 1;
         for f in &self.factors {
             let ido = n / (f.ip * l1);
-            let (src, dst): (&mut [f64], &mut [f64]) = if in_c {
+            let (src, dst): (&mut [X4], &mut [X4]) = if in_c {
                 (&mut *c, &mut *ch)
             } else {
                 (&mut *ch, &mut *c)
@@ -460,7 +525,7 @@ impl RealFftBackward {
 // output CH (ido, l1, cdim) -- the transposition FFTPACK performs per pass.
 // MULPM(a, b, c, d, e, f) from pocketfft: a = c*e + d*f, b = c*f - d*e.
 
-fn radb2(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
+fn radb2(ido: usize, l1: usize, cc: &[X4], ch: &mut [X4], wa: &[f64]) {
     let cci = |a: usize, b: usize, c: usize| a + ido * (b + 2 * c);
     let chi = |a: usize, b: usize, c: usize| a + ido * (b + l1 * c);
     for k in 0..l1 {
@@ -491,7 +556,7 @@ fn radb2(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
     }
 }
 
-fn radb3(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
+fn radb3(ido: usize, l1: usize, cc: &[X4], ch: &mut [X4], wa: &[f64]) {
     const TAUR: f64 = -0.5;
     let cci = |a: usize, b: usize, c: usize| a + ido * (b + 3 * c);
     let chi = |a: usize, b: usize, c: usize| a + ido * (b + l1 * c);
@@ -528,7 +593,7 @@ fn radb3(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
     }
 }
 
-fn radb4(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
+fn radb4(ido: usize, l1: usize, cc: &[X4], ch: &mut [X4], wa: &[f64]) {
     let cci = |a: usize, b: usize, c: usize| a + ido * (b + 4 * c);
     let chi = |a: usize, b: usize, c: usize| a + ido * (b + l1 * c);
     let w = |x: usize, i: usize| wa[i + x * (ido - 1)];
@@ -560,7 +625,7 @@ fn radb4(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
     for k in 0..l1 {
         for i in (2..ido).step_by(2) {
             let ic = ido - i;
-            let pm = |a: f64, b: f64| (a + b, a - b);
+            let pm = |a: X4, b: X4| (a + b, a - b);
             let (tr2, tr1) = pm(cc[cci(i - 1, 0, k)], cc[cci(ic - 1, 3, k)]);
             let (ti1, ti2) = pm(cc[cci(i, 0, k)], cc[cci(ic, 3, k)]);
             let (tr4, ti3) = pm(cc[cci(i, 2, k)], cc[cci(ic, 1, k)]);
@@ -579,7 +644,7 @@ fn radb4(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
     }
 }
 
-fn radb5(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
+fn radb5(ido: usize, l1: usize, cc: &[X4], ch: &mut [X4], wa: &[f64]) {
     let cci = |a: usize, b: usize, c: usize| a + ido * (b + 5 * c);
     let chi = |a: usize, b: usize, c: usize| a + ido * (b + l1 * c);
     let w = |x: usize, i: usize| wa[i + x * (ido - 1)];
@@ -605,7 +670,7 @@ fn radb5(ido: usize, l1: usize, cc: &[f64], ch: &mut [f64], wa: &[f64]) {
     for k in 0..l1 {
         for i in (2..ido).step_by(2) {
             let ic = ido - i;
-            let pm = |a: f64, b: f64| (a + b, a - b);
+            let pm = |a: X4, b: X4| (a + b, a - b);
             let (tr2, tr5) = pm(cc[cci(i - 1, 2, k)], cc[cci(ic - 1, 1, k)]);
             let (ti5, ti2) = pm(cc[cci(i, 2, k)], cc[cci(ic, 1, k)]);
             let (tr3, tr4) = pm(cc[cci(i - 1, 4, k)], cc[cci(ic - 1, 3, k)]);
@@ -638,8 +703,8 @@ fn radbg(
     ido: usize,
     ip: usize,
     l1: usize,
-    cc: &mut [f64],
-    ch: &mut [f64],
+    cc: &mut [X4],
+    ch: &mut [X4],
     wa: &[f64],
     csarr: &[f64],
 ) {
