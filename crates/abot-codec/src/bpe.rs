@@ -249,7 +249,6 @@ pub(crate) struct Scratch {
     entries: Vec<(u32, u32)>,
     /// Ranks with a non-empty list.
     pending: Vec<u64>,
-    same: Vec<u32>,
 }
 
 impl Encoder {
@@ -499,7 +498,6 @@ impl Encoder {
             heads,
             entries,
             pending,
-            same,
             ..
         } = scratch;
         if heads.len() != self.by_rank.len() {
@@ -527,13 +525,11 @@ impl Encoder {
             let r = word * 64 + bits.trailing_zeros() as usize;
             queue.pending[word] &= bits - 1;
             let (a, b, new) = self.by_rank[r];
-            same.clear();
+            // Merging only queues pairs of later ranks, so this list stays as it is.
             let mut e = std::mem::replace(&mut queue.heads[r], u32::MAX);
             while e != u32::MAX {
-                same.push(queue.entries[e as usize].0);
-                e = queue.entries[e as usize].1;
-            }
-            for &pos in same.iter() {
+                let (pos, next) = queue.entries[e as usize];
+                e = next;
                 let pos = pos as usize;
                 let run = runs[pos];
                 if a == b {
