@@ -593,20 +593,17 @@ impl FastTokenizer {
         const EXACT: f64 = 9_007_199_254_740_992.0; // 2^53, as in `quantised`
         scratch.coeffs.resize(x.len(), 0.0);
         dct.forward(x, d, &mut scratch.coeffs);
-        scratch.cps.clear();
-        for &c in &scratch.coeffs {
+        scratch.cps.resize(x.len(), 0);
+        // No early exit, so that the loop vectorises; a bad chunk is rare and re-checked.
+        let mut ok = true;
+        for (cp, &c) in scratch.cps.iter_mut().zip(&scratch.coeffs) {
             let r = round_half_even(c * self.scale);
-            // NaN is what non-finite input becomes.
-            if r.is_nan() || r.abs() > EXACT {
-                return false;
-            }
-            let cp = (r as i64).saturating_sub(self.min_token).max(0);
-            if !(cp < 0xD800 || (0xE000..=0x10_FFFF).contains(&cp)) {
-                return false;
-            }
-            scratch.cps.push(cp as u32);
+            let v = (r as i64).saturating_sub(self.min_token).max(0);
+            // False for NaN too, which is what non-finite input becomes.
+            ok &= r.abs() <= EXACT && (v < 0xD800 || (0xE000..=0x10_FFFF).contains(&v));
+            *cp = v as u32;
         }
-        true
+        ok
     }
 
     fn unspellable(&self, chunk: usize, d: usize, coeffs: &[i64]) -> CodecError {
