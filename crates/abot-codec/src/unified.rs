@@ -41,7 +41,11 @@ fn check_rows(arg: &'static str, x: &[f64], dim: usize) -> Result<usize> {
     // Blocks of 64 without an early exit vectorise; the block that fails is then searched.
     let bad = |b: &[f64]| b.iter().fold(false, |acc, v| acc | !v.is_finite());
     if let Some(block) = x.chunks(64).position(bad) {
-        let i = block * 64 + x[block * 64..].iter().position(|v| !v.is_finite()).unwrap_or(0);
+        let i = block * 64
+            + x[block * 64..]
+                .iter()
+                .position(|v| !v.is_finite())
+                .unwrap_or(0);
         return Err(CodecError::Value {
             arg,
             message: format!("{arg}[{}, {}] is {}", i / dim, i % dim, x[i]),
