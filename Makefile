@@ -58,13 +58,16 @@ lint: $(BUILD) ## rustfmt, clippy, ruff, mypy stubtest
 FUZZ_SECONDS ?= 60
 # New inputs go to fuzz/work (ignored); the committed corpus seeds the run and is what the tests
 # replay. RUSTC_BOOTSTRAP lets cargo-fuzz's nightly flags through the stable toolchain.
-fuzz: ## fuzz the URDF parser and FAST decode, FUZZ_SECONDS each (installs cargo-fuzz)
+fuzz: ## fuzz the URDF parser, FAST decode and spec parsing, FUZZ_SECONDS each (installs cargo-fuzz)
 	command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
 	mkdir -p crates/abot-kinematics/fuzz/work crates/abot-codec/fuzz/work
 	cd crates/abot-kinematics/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run urdf_parse \
 	    work corpus/urdf_parse -- -max_total_time=$(FUZZ_SECONDS)
 	cd crates/abot-codec/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run fast_decode \
 	    work corpus/fast_decode -- -max_total_time=$(FUZZ_SECONDS)
+	mkdir -p crates/abot-codec/fuzz/work-spec
+	cd crates/abot-codec/fuzz && RUSTC_BOOTSTRAP=1 cargo fuzz run spec_parse \
+	    work-spec corpus/spec_parse -- -max_total_time=$(FUZZ_SECONDS)
 
 clean: ## remove build outputs and the virtual environment
 	cargo clean

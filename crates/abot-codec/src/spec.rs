@@ -22,6 +22,10 @@ use serde::{Deserialize, Serialize};
 /// A half-open index range `[start, end)` into a vector.
 pub type Slice = [usize; 2];
 
+/// The most values an action or state vector may have: far beyond any robot, and small enough
+/// that validation's per-index bookkeeping is never a huge allocation.
+pub const MAX_DIM: usize = 1 << 16;
+
 /// What an arm's action values are.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "lowercase", deny_unknown_fields)]
@@ -360,9 +364,25 @@ impl ActionSpec {
                 self.arms[0].side
             )));
         }
+        for (what, dim) in [
+            ("action_dim", self.action_dim),
+            ("state_dim", self.state_dim),
+        ] {
+            if dim > MAX_DIM {
+                return Err(bad(format!(
+                    "{what} = {dim} is more values than any robot has (at most {MAX_DIM})"
+                )));
+            }
+        }
         let mut act: Vec<Option<String>> = vec![None; self.action_dim];
         let mut st: Vec<Option<String>> = vec![None; self.state_dim];
-        for &i in &self.ignore {
+        for (k, &i) in self.ignore.iter().enumerate() {
+            if i >= self.action_dim {
+                return Err(bad(format!(
+                    "ignore[{k}] = {i} is beyond the action vector of {} values",
+                    self.action_dim
+                )));
+            }
             claim(&mut act, "action", [i, i + 1], format!("ignore[{i}]"))?;
         }
         let mut arms = Vec::new();
@@ -545,4 +565,40 @@ impl ActionSpec {
             arms,
         })
     }
+}
+
+/// What the spec fuzz target runs on each input: the first byte picks TOML (even) or JSON (odd)
+/// for the rest. A spec that parses is validated, and a valid one must come back unchanged
+/// through both formats. Specs that name a URDF are only parsed: resolving them would read
+/// whatever path the input names. Public so the regular tests can replay the fuzz corpus.
+#[doc(hidden)]
+pub fn fuzz_one(data: &[u8]) {
+    let [kind, rest @ ..] = data else {
+        return;
+    };
+    let Ok(text) = std::str::from_utf8(rest) else {
+        return;
+    };
+    let parsed = if kind % 2 == 0 {
+        ActionSpec::from_toml(text, "<fuzz>")
+    } else {
+        ActionSpec::from_json(text, "<fuzz>")
+    };
+    let Ok(spec) = parsed else {
+        return;
+    };
+    let urdf = spec
+        .arms
+        .iter()
+        .any(|a| matches!(a.state, StateKind::Joints { .. }));
+    if urdf || spec.resolve().is_err() {
+        return;
+    }
+    let json = spec.to_json().expect("a valid spec writes as JSON");
+    assert_eq!(
+        ActionSpec::from_json(&json, "<json>").ok(),
+        Some(spec.clone())
+    );
+    let toml = spec.to_toml().expect("a valid spec writes as TOML");
+    assert_eq!(ActionSpec::from_toml(&toml, "<toml>").ok(), Some(spec));
 }
