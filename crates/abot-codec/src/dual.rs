@@ -70,7 +70,7 @@ pub fn unpad_from_dual(x: &[f64], arm: Arm) -> Result<Vec<f64>> {
 }
 
 fn finite(x: &[f64], width: usize) -> Result<()> {
-    match x.iter().position(|v| !v.is_finite()) {
+    match crate::first_non_finite(x) {
         Some(at) => Err(CodecError::Value {
             arg: "x",
             message: format!("x[{}, {}] is {}", at / width, at % width, x[at]),

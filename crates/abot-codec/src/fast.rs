@@ -154,9 +154,8 @@ impl Dct {
         }
     }
 
-    /// `out (T, D) = DCT-III (the inverse) of c (T, D)` along T. Quantised chunks are mostly
-    /// zero coefficients, so only the non-zero ones are spread over time, one column at a time
-    /// into a contiguous buffer (the inner loop then vectorises).
+    /// `out (T, D) = DCT-III (the inverse) of c (T, D)` along T, one column at a time. Quantised
+    /// chunks are mostly zero coefficients, so only the non-zero ones are spread over time.
     fn inverse(&self, c: &[f64], d: usize, out: &mut [f64]) {
         let n = self.n;
         // cos(πk(2(n−1−i)+1)/2n) = (−1)^k cos(πk(2i+1)/2n): the even and the odd k summed
@@ -487,15 +486,15 @@ impl FastTokenizer {
         self.pieces.get(idx)?.as_deref()
     }
 
-    /// The pieces of `ids`, concatenated; `Err(j)` at the first id without one, unless `skip`
-    /// drops those.
-    fn bytes_of(&self, ids: &[i64], skip: bool) -> std::result::Result<Vec<u8>, usize> {
+    /// The pieces of `ids`, concatenated (ids without one are skipped), and the position of the
+    /// first such id.
+    fn bytes_of(&self, ids: &[i64]) -> (Vec<u8>, Option<usize>) {
         let mut total = 0;
+        let mut unknown = None;
         for (j, &id) in ids.iter().enumerate() {
             match self.piece(id) {
                 Some(p) => total += p.len(),
-                None if skip => {}
-                None => return Err(j),
+                None => unknown = unknown.or(Some(j)),
             }
         }
         let mut bytes = vec![0; total + 8];
@@ -512,21 +511,22 @@ impl FastTokenizer {
             pos += p.len();
         }
         bytes.truncate(total);
-        Ok(bytes)
+        (bytes, unknown)
     }
 
     fn decode_one(&self, ids: &[i64], dct: &Dct, d: usize, out: &mut [f64]) -> Result<(), Fault> {
-        let bytes = self.bytes_of(ids, false).map_err(|j| {
+        let (bytes, unknown) = self.bytes_of(ids);
+        if let Some(j) = unknown {
             let id = ids[j];
-            Fault(if id < 0 {
+            return Err(Fault(if id < 0 {
                 format!("id {id} at position {j} is negative")
             } else {
                 format!(
                     "id {id} at position {j} is outside the vocabulary (0..{})",
                     self.pieces.len()
                 )
-            })
-        })?;
+            }));
+        }
         let text = std::str::from_utf8(&bytes).map_err(|e| {
             let at = e.valid_up_to();
             let mut end = 0;
@@ -555,14 +555,14 @@ impl FastTokenizer {
     }
 
     fn decode_lossy(&self, ids: &[i64], dct: &Dct, d: usize, out: &mut [f64]) -> bool {
-        let known = ids.iter().all(|&id| self.piece(id).is_some());
-        let Ok(bytes) = self.bytes_of(ids, true) else {
-            unreachable!("skipping never fails")
-        };
-        let utf8 = bytes.utf8_chunks().all(|c| c.invalid().is_empty());
-        let chars = bytes.utf8_chunks().flat_map(|c| c.valid().chars());
+        let (bytes, unknown) = self.bytes_of(ids);
+        let mut utf8 = true;
+        let chars = bytes.utf8_chunks().flat_map(|c| {
+            utf8 &= c.invalid().is_empty();
+            c.valid().chars()
+        });
         let found = self.reconstruct(chars, dct, d, out);
-        known && utf8 && found == out.len()
+        unknown.is_none() && utf8 && found == out.len()
     }
 
     /// Coefficient characters (missing ones are zero, extra ones ignored) → actions, as the
@@ -926,7 +926,7 @@ fn round_half_even(v: f64) -> f64 {
 
 /// Rounded scaled DCT coefficients (T·D) of one chunk, checking every value first.
 fn quantised(dct: &Dct, x: &[f64], chunk: usize, d: usize, scale: f64) -> Result<Vec<i64>> {
-    if let Some(j) = x.iter().position(|v| !v.is_finite()) {
+    if let Some(j) = crate::first_non_finite(x) {
         return Err(CodecError::Value {
             arg: "chunks",
             message: format!(

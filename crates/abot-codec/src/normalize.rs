@@ -97,7 +97,7 @@ fn check(x: &[f64], d: usize) -> Result<()> {
             message: format!("{} values do not split into rows of {d}", x.len()),
         });
     }
-    if let Some(at) = x.iter().position(|v| !v.is_finite()) {
+    if let Some(at) = crate::first_non_finite(x) {
         return Err(CodecError::Value {
             arg: "x",
             message: format!("x[{}, {}] is {}", at / d, at % d, x[at]),

@@ -275,7 +275,7 @@ impl Dim {
     }
 }
 
-/// Values per block of the finiteness check.
+/// Values per parallel task of the finiteness check.
 const FINITE_BLOCK: usize = 1 << 14;
 
 /// Per-dimension statistics of a stream of `dim`-vectors.
@@ -378,16 +378,11 @@ impl NormStats {
         }
         let included = |i: usize| mask.is_none_or(|m| if m.len() == d { m[i % d] } else { m[i] });
         let first_bad = match mask {
-            // Blocks without an early exit vectorise, in parallel; the failing one is searched.
             None => x
                 .par_chunks(FINITE_BLOCK)
-                .position_first(|b| b.iter().fold(false, |acc, v| acc | !v.is_finite()))
-                .and_then(|b| {
-                    let from = b * FINITE_BLOCK;
-                    x[from..]
-                        .iter()
-                        .position(|v| !v.is_finite())
-                        .map(|i| from + i)
+                .enumerate()
+                .find_map_first(|(b, block)| {
+                    crate::first_non_finite(block).map(|i| b * FINITE_BLOCK + i)
                 }),
             Some(_) => (0..x.len()).find(|&i| included(i) && !x[i].is_finite()),
         };

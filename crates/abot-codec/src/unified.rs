@@ -38,14 +38,7 @@ fn check_rows(arg: &'static str, x: &[f64], dim: usize) -> Result<usize> {
             message: format!("{} values do not split into rows of {dim}", x.len()),
         });
     }
-    // Blocks of 64 without an early exit vectorise; the block that fails is then searched.
-    let bad = |b: &[f64]| b.iter().fold(false, |acc, v| acc | !v.is_finite());
-    if let Some(block) = x.chunks(64).position(bad) {
-        let i = block * 64
-            + x[block * 64..]
-                .iter()
-                .position(|v| !v.is_finite())
-                .unwrap_or(0);
+    if let Some(i) = crate::first_non_finite(x) {
         return Err(CodecError::Value {
             arg,
             message: format!("{arg}[{}, {}] is {}", i / dim, i % dim, x[i]),
