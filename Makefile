@@ -24,8 +24,8 @@ $(PY):
 	python3 -m venv $(VENV)
 
 $(DEPS): requirements.txt | $(PY)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -r requirements.txt
+	$(PY) -m pip install -q --no-cache-dir --upgrade pip
+	$(PY) -m pip install -q --no-cache-dir -r requirements.txt
 	touch $@
 
 $(BUILD): $(DEPS) $(RUST_SRC)
