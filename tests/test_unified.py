@@ -141,6 +141,28 @@ def test_bimanual_absolute_quaternion_poses():
     assert np.abs(from_unified(u, states, spec) - actions).max() <= 1e-9
 
 
+def test_the_first_bad_row_is_reported_over_arms_and_threads():
+    """Rows go in blocks, arm by arm, over the pool: the error still names the first bad row."""
+    spec = ActionSpec.from_dict(ALOHA)
+    n = 5000
+    states, actions = np.zeros((n, 16)), np.zeros((n, 16))
+    for x in (states, actions):
+        x[:, [3, 11]] = 1.0  # identity quaternions (w first)
+    actions[4000, 11:15] = 0.0  # right arm, a later block
+    actions[1703, 11:15] = 0.0  # right arm
+    actions[1710, 3:7] = 0.0  # left arm, same block, later row
+    for parallel in (True, False):
+        abot_core.set_parallelism(parallel)
+        try:
+            with pytest.raises(ValueError, match=r"actions\[1703\] \(rotation\)"):
+                to_unified(actions, states, spec)
+        finally:
+            abot_core.set_parallelism(True)
+    states[1703, 3:7] = 0.0  # the left arm's state in that row fails first
+    with pytest.raises(ValueError, match=r"states\[1703\] \(rotation\)"):
+        to_unified(actions, states, spec)
+
+
 def test_ee_deltas_in_euler_angles():
     spec = ActionSpec.from_dict(
         {

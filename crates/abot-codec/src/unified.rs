@@ -65,6 +65,7 @@ fn paired_rows(
 }
 
 /// The end-effector pose (position, unit quaternion) an arm's state row describes.
+#[inline(always)]
 fn state_pose(arm: &ResolvedArm, row: &[f64], t: usize) -> Result<(Vec3, Quat)> {
     match &arm.state {
         ResolvedState::Pose { position, rotation } => {
@@ -123,6 +124,10 @@ pub fn mask(spec: &Resolved) -> [bool; 14] {
     m
 }
 
+/// Rows converted together: their relative rotations go to rotation vectors in one tight loop
+/// after the rest of each row is done.
+const BLOCK: usize = 32;
+
 /// Native actions (`t·action_dim`) and states (`t·state_dim`) to unified actions (`t·14`).
 pub fn to_unified(
     actions: &[f64],
@@ -131,36 +136,74 @@ pub fn to_unified(
 ) -> Result<(Vec<f64>, [bool; 14])> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
     let n = paired_rows(("actions", actions, ad), states, sd)?;
-    // A row costs ≈ 75 ns: a 1,000-step trajectory is worth splitting over the pool already.
-    let out = map_chunked(n, 14, 256, |t, row| {
-        let (a, s) = (
-            &actions[t * ad..(t + 1) * ad],
-            &states[t * sd..(t + 1) * sd],
-        );
+    // Each row ends in a chain of a square root, two divisions and a polynomial (the rotation
+    // vector). Inside the row loop that chain stalls the next row; run separately over a block
+    // the chains of consecutive rows overlap. Blocks go to the pool 8 at a time (256 rows, at
+    // ≈ 50 ns a row worth splitting already for a 1,000-step trajectory); the last block is
+    // padded and cut off after.
+    let blocks = n.div_ceil(BLOCK);
+    let mut out = map_chunked(blocks, 14 * BLOCK, 8, |b, part| {
+        let first = b * BLOCK;
+        let rows = BLOCK.min(n - first);
+        let row = |t: usize| {
+            (
+                &actions[t * ad..(t + 1) * ad],
+                &states[t * sd..(t + 1) * sd],
+            )
+        };
         for arm in &spec.arms {
-            let o = &mut row[arm.side.offset()..][..7];
-            let (dp, dr) = arm_delta(arm, a, s, t)?;
-            o[..3].copy_from_slice(&dp);
-            o[3..6].copy_from_slice(&dr);
-            if let Some(g) = &arm.gripper {
-                o[6] = gripper_to_unit(a[g.action], g.open, g.closed);
+            let o = arm.side.offset();
+            let mut rel = [[0.0; 4]; BLOCK];
+            for (k, (q, out)) in rel
+                .iter_mut()
+                .zip(part.chunks_exact_mut(14))
+                .take(rows)
+                .enumerate()
+            {
+                let t = first + k;
+                let (a, s) = row(t);
+                let (dp, dq) = match arm_delta(arm, a, s, t) {
+                    Ok(step) => step,
+                    Err(e) => {
+                        // The arms go one after the other: an earlier row may fail for an
+                        // earlier arm, and the first failing row is the one to report.
+                        for t in first..t {
+                            let (a, s) = row(t);
+                            for arm in &spec.arms {
+                                arm_delta(arm, a, s, t)?;
+                            }
+                        }
+                        return Err(e);
+                    }
+                };
+                out[o..o + 3].copy_from_slice(&dp);
+                *q = dq;
+                if let Some(g) = &arm.gripper {
+                    out[o + 6] = gripper_to_unit(a[g.action], g.open, g.closed);
+                }
+            }
+            for (out, q) in part.chunks_exact_mut(14).zip(&rel[..rows]) {
+                out[o + 3..o + 6].copy_from_slice(&quat_to_rotvec_unit(*q));
             }
         }
         Ok(())
     })
     .map_err(|(_, e): (usize, CodecError)| e)?;
+    out.truncate(n * 14);
     Ok((out, mask(spec)))
 }
 
-/// The end-effector-frame step `(Δp, Δrotvec)` one arm's action commands.
-fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3, Vec3)> {
+/// The step one arm's action commands: the end-effector-frame translation and the rotation
+/// from the current orientation to the commanded one, as a unit quaternion.
+///
+/// Written as straight-line code with no closures: a call that is not inlined passes its
+/// vectors through the stack as scalar stores read back as vector loads, and those
+/// store-forwarding stalls cost more than this arithmetic.
+#[inline(always)]
+fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3, Quat)> {
     let (p, q) = state_pose(arm, s, t)?;
-    let toward = |target_p: Vec3, target_q: Quat| {
-        let inv = quat_conj(q);
-        let dp = quat_rotate(inv, sub3(target_p, p));
-        (dp, quat_to_rotvec_unit(quat_mul(inv, target_q)))
-    };
-    Ok(match &arm.action {
+    let inv = quat_conj(q);
+    let (target_p, target_q) = match &arm.action {
         ResolvedAction::Absolute { position, rotation } => {
             let target_q = match rotation {
                 Some((sl, repr)) => repr
@@ -168,7 +211,7 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
                     .map_err(|e| item("actions", t, "rotation", e))?,
                 None => q,
             };
-            toward(vec3(at(a, *position)), target_q)
+            (vec3(at(a, *position)), target_q)
         }
         ResolvedAction::Joints { indices } => {
             // Validation pairs joint actions with a joint state.
@@ -178,8 +221,7 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
                     message: "joint actions need a joint state".into(),
                 });
             };
-            let (tp, tq) = fk(chain, at(a, *indices))?;
-            toward(tp, tq)
+            fk(chain, at(a, *indices))?
         }
         ResolvedAction::Delta {
             frame,
@@ -189,27 +231,23 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
             rotation_scale,
         } => {
             let dp = vec3(at(a, *position)).map(|v| v * position_scale);
-            let dr = match rotation {
+            let dq = match rotation {
                 Some((sl, Repr::Rotvec)) => {
                     let r = vec3(at(a, *sl)).map(|v| v * rotation_scale);
-                    quat_to_rotvec_unit(
-                        Repr::Rotvec
-                            .to_quat(&r)
-                            .map_err(|e| item("actions", t, "rotation", e))?,
-                    )
+                    Repr::Rotvec.to_quat(&r)
                 }
-                Some((sl, repr)) => quat_to_rotvec_unit(
-                    repr.to_quat(at(a, *sl))
-                        .map_err(|e| item("actions", t, "rotation", e))?,
-                ),
-                None => [0.0; 3],
-            };
-            match frame {
-                Frame::Ee => (dp, dr),
-                Frame::Base => (quat_rotate(quat_conj(q), dp), quat_rotate(quat_conj(q), dr)),
+                Some((sl, repr)) => repr.to_quat(at(a, *sl)),
+                None => Ok([0.0, 0.0, 0.0, 1.0]),
             }
+            .map_err(|e| item("actions", t, "rotation", e))?;
+            // A base-frame step R seen from the end effector is q⁻¹ R q.
+            return Ok(match frame {
+                Frame::Ee => (dp, dq),
+                Frame::Base => (quat_rotate(inv, dp), quat_mul(quat_mul(inv, dq), q)),
+            });
         }
-    })
+    };
+    Ok((quat_rotate(inv, sub3(target_p, p)), quat_mul(inv, target_q)))
 }
 
 /// Unified actions (`t·14`) back to native actions (`t·action_dim`) given the states the

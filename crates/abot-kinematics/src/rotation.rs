@@ -22,6 +22,57 @@ fn atan2(y: f64, x: f64) -> f64 {
     libm::atan2(y, x)
 }
 
+/// `atan2(y, x)` for `y, x ≥ 0`, as the rotation-vector angle needs (`|v|` against `w ≥ 0`).
+///
+/// Branch-free, so the random signs and sizes of real rotations cost no mispredictions, and
+/// within ≈ 1 ulp of the correctly rounded value (`first_quadrant_atan2_is_within_2_ulp`).
+/// With `t = min / max ∈ [0, 1]`, t above tan(π/8) is reduced by
+/// atan(t) = π/4 + atan((t − 1)/(t + 1)); then atan(u) = u + u·z·P(z), z = u², where P of degree
+/// 10 interpolates (atan(√z)/√z − 1)/z at the 11 Chebyshev nodes of [0, tan²(π/8)]
+/// (`scripts/fit_atan.py` recomputes the coefficients). A NaN in either argument gives NaN.
+#[inline]
+#[must_use]
+pub fn atan2_first_quadrant(y: f64, x: f64) -> f64 {
+    const P: [f64; 11] = [
+        -0.333_333_333_333_333_3,
+        0.199_999_999_999_955_2,
+        -0.142_857_142_846_665_42,
+        0.111_111_110_152_563_61,
+        -0.090_909_045_781_239_03,
+        0.076_921_831_908_260_87,
+        -0.066_645_114_473_819_48,
+        0.058_581_489_128_022_1,
+        -0.050_854_497_379_402_6,
+        0.039_231_658_295_587_19,
+        -0.019_176_887_119_062_26,
+    ];
+    const TAN_PI_8: f64 = 0.414_213_562_373_095_1;
+    // π/4 and π/2 as a double plus the rounding error of that double.
+    const PI_4: (f64, f64) = (std::f64::consts::FRAC_PI_4, 3.061_616_997_868_383e-17);
+    const PI_2: (f64, f64) = (std::f64::consts::FRAC_PI_2, 6.123_233_995_736_766e-17);
+    let swap = y > x;
+    let (lo, hi) = if swap { (x, y) } else { (y, x) };
+    // One division: atan(lo/hi) directly, or π/4 + atan((lo − hi)/(lo + hi)) above tan(π/8).
+    let big = lo > TAN_PI_8 * hi;
+    let (num, den) = if big { (lo - hi, lo + hi) } else { (lo, hi) };
+    // atan2(0, 0) = 0, as libm gives, instead of 0/0.
+    let u = if den == 0.0 { 0.0 } else { num / den };
+    let z = u * u;
+    // Estrin's scheme: the terms' products are independent, so the polynomial costs about four
+    // multiplication latencies instead of ten.
+    let (z2, z4) = (z * z, z * z * (z * z));
+    let c = |i: usize| P[i] + z * P[i + 1];
+    let p = (c(0) + z2 * c(2)) + z4 * ((c(4) + z2 * c(6)) + z4 * (c(8) + z2 * P[10]));
+    let a = u + u * z * p;
+    let (off, off_lo) = if big { PI_4 } else { (0.0, 0.0) };
+    let r = off + (a + off_lo);
+    if swap {
+        PI_2.0 - (r - PI_2.1)
+    } else {
+        r
+    }
+}
+
 /// Below this angle the series expansions replace `θ / sin(θ/2)` (as scipy does).
 const SMALL_ANGLE: f64 = 1e-3;
 
@@ -170,23 +221,31 @@ pub fn quat_canonical(q: Quat) -> Quat {
 }
 
 /// Rotation vector of a unit quaternion, in the θ ∈ [0, π] convention.
-#[inline]
+///
+/// Always inlined: called, its quaternion and result cross the stack as scalar stores read
+/// back as vector loads, a store-forwarding stall that cost twice the arithmetic.
+#[inline(always)]
 #[must_use]
 pub fn quat_to_rotvec_unit(q: Quat) -> Vec3 {
-    let q = quat_canonical(q);
+    // q and −q are one rotation. The sign of w is random in real data, so the w > 0
+    // representative comes from copysign rather than a branch; only w = ±0 needs the tie-break.
+    let (q, sign) = if q[3] == 0.0 {
+        (quat_canonical(q), 1.0)
+    } else {
+        (q, 1.0_f64.copysign(q[3]))
+    };
     let v = [q[0], q[1], q[2]];
     // |v| <= 1, so only underflow can happen, and only when θ is tiny: the series below then
     // gives 2v, which is exact to first order whatever `s` came out as.
     let s = dot3(v, v).sqrt();
-    let angle = 2.0 * atan2(s, q[3]);
-    // For a unit quaternion |v| = sin(θ/2); dividing by it directly avoids a sin() call.
-    let scale = if angle <= SMALL_ANGLE {
-        let a2 = angle * angle;
-        2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0
-    } else {
-        angle / s
-    };
-    scale3(v, scale)
+    let angle = 2.0 * atan2_first_quadrant(s, q[3].abs());
+    // For a unit quaternion |v| = sin(θ/2); dividing by it directly avoids a sin() call. Both
+    // are computed so that the choice is a select: small steps are common in real data.
+    let a2 = angle * angle;
+    let series = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0;
+    let direct = angle / s;
+    let scale = if angle <= SMALL_ANGLE { series } else { direct };
+    scale3(v, scale * sign)
 }
 
 /// Unit quaternion of a rotation vector (any angle; w < 0 when θ > π, as scipy returns).
@@ -530,8 +589,19 @@ impl Repr {
     }
 
     /// Unit quaternion of one rotation given in this representation.
-    #[inline]
+    ///
+    /// The scalar-last quaternion, the commonest source layout, is always inlined: returned
+    /// from a call, the quaternion went through the stack as scalar stores read back as vector
+    /// loads, a store-forwarding stall that cost more than the normalisation itself.
+    #[inline(always)]
     pub fn to_quat(self, x: &[f64]) -> Result<Quat, Fault> {
+        match self {
+            Self::QuatXyzw => quat_normalize([x[0], x[1], x[2], x[3]]),
+            _ => self.to_quat_other(x),
+        }
+    }
+
+    fn to_quat_other(self, x: &[f64]) -> Result<Quat, Fault> {
         match self {
             Self::Rotvec => {
                 check_finite(x)?;

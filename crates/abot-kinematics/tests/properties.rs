@@ -92,3 +92,43 @@ proptest! {
         }
     }
 }
+
+/// Distance in units in the last place between two finite doubles of the same sign.
+fn ulps(a: f64, b: f64) -> u64 {
+    (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs()
+}
+
+#[test]
+fn first_quadrant_atan2_is_within_2_ulp() {
+    use abot_kinematics::rotation::atan2_first_quadrant as ours;
+    // The reduction's seams (tan(π/8), 1), the axes, tiny and huge ratios, then a dense sweep
+    // of the angle and random magnitudes.
+    let k = std::f64::consts::FRAC_PI_8.tan();
+    let mut cases = vec![
+        (0.0, 1.0),
+        (1.0, 0.0),
+        (0.0, 0.0),
+        (1.0, 1.0),
+        (1e-300, 1.0),
+    ];
+    for t in [k, 1.0, 1e-8, 1e-170, 1e170] {
+        for d in [-2.0, -1.0, 0.0, 1.0, 2.0] {
+            let t = f64::from_bits((t.to_bits() as i64 + d as i64) as u64);
+            cases.extend([(t, 1.0), (1.0, t), (3.0 * t, 3.0)]);
+        }
+    }
+    let n = 200_000;
+    for i in 0..=n {
+        let a = std::f64::consts::FRAC_PI_2 * f64::from(i) / f64::from(n);
+        let r = 1e-3 + f64::from(i % 997) * 0.37;
+        cases.push((r * a.sin(), r * a.cos()));
+    }
+    for (y, x) in cases {
+        let (got, want) = (ours(y, x), y.atan2(x));
+        assert!(
+            ulps(got, want) <= 2,
+            "atan2({y:e}, {x:e}) = {got:e}, want {want:e}"
+        );
+    }
+    assert!(ours(f64::NAN, 1.0).is_nan() && ours(1.0, f64::NAN).is_nan());
+}
