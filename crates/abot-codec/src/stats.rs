@@ -13,44 +13,64 @@ use serde::{Deserialize, Serialize};
 
 /// Bins per histogram.
 const BINS: usize = 1 << 16;
-/// Rows per partial state in `update` (each costs a histogram per dimension, 512 KiB, and its
-/// merge). Fixed, so that results do not depend on the number of threads.
+/// Rows per partial state in `update` (each costs a histogram per dimension, 256 KiB of `u32`,
+/// and its merge). Fixed, so that results do not depend on the number of threads.
 const CHUNK_ROWS: usize = 1 << 20;
-/// Rows transposed at a time: a block of columns stays in L1/L2.
+/// Rows per block of `add_block`, read twice: 2,048 rows of 14 values stay in L2 between the reads.
 const BLOCK_ROWS: usize = 2048;
+
+/// A histogram count: `u32` while one chunk of at most `CHUNK_ROWS` rows is counted (half the
+/// memory, so more of the histograms stay in cache: ≈ 20 % faster updates), `u64` once pooled.
+trait Count:
+    Copy + Default + PartialEq + std::ops::AddAssign + From<u8> + Into<u64> + std::fmt::Debug
+{
+}
+impl Count for u32 {}
+impl Count for u64 {}
+const _: () = assert!(CHUNK_ROWS <= u32::MAX as usize);
 
 /// One dimension's histogram: bin `j` counts values in `[(base + j)·width, (base + j + 1)·width)`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct Sketch {
+#[serde(bound(
+    serialize = "C: Count + Serialize",
+    deserialize = "C: Count + Deserialize<'de>"
+))]
+struct Sketch<C = u64> {
     width: f64,
     base: f64,
     /// Sparse `(bin, count)` when serialised; dense while accumulating.
     #[serde(with = "sparse")]
-    counts: Vec<u64>,
+    counts: Vec<C>,
 }
 
 mod sparse {
+    use super::Count;
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-    pub fn serialize<S: Serializer>(counts: &[u64], s: S) -> Result<S::Ok, S::Error> {
-        let pairs: Vec<(usize, u64)> = counts
+    pub fn serialize<S: Serializer, C: Count + Serialize>(
+        counts: &[C],
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
+        let pairs: Vec<(usize, C)> = counts
             .iter()
             .copied()
             .enumerate()
-            .filter(|&(_, c)| c > 0)
+            .filter(|&(_, c)| c != C::default())
             .collect();
         (counts.len(), pairs).serialize(s)
     }
 
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u64>, D::Error> {
-        let (len, pairs): (usize, Vec<(usize, u64)>) = Deserialize::deserialize(d)?;
+    pub fn deserialize<'de, D: Deserializer<'de>, C: Count + Deserialize<'de>>(
+        d: D,
+    ) -> Result<Vec<C>, D::Error> {
+        let (len, pairs): (usize, Vec<(usize, C)>) = Deserialize::deserialize(d)?;
         if len != super::BINS {
             return Err(serde::de::Error::custom(format!(
                 "expected {} bins, got {len}",
                 super::BINS
             )));
         }
-        let mut counts = vec![0; len];
+        let mut counts = vec![C::default(); len];
         for (i, c) in pairs {
             *counts
                 .get_mut(i)
@@ -81,13 +101,13 @@ fn width_for(lo: f64, hi: f64, at_least: f64) -> f64 {
     w
 }
 
-impl Sketch {
+impl<C: Count> Sketch<C> {
     fn new(lo: f64, hi: f64) -> Self {
         let width = width_for(lo, hi, 0.0);
         Self {
             width,
             base: (lo / width).floor(),
-            counts: vec![0; BINS],
+            counts: vec![C::default(); BINS],
         }
     }
 
@@ -105,8 +125,13 @@ impl Sketch {
         };
         let width = width_for(lo, hi, at_least.max(self.width));
         let base = (lo / width).floor();
-        let mut counts = vec![0; BINS];
-        for (j, &c) in self.counts.iter().enumerate().filter(|(_, &c)| c > 0) {
+        let mut counts = vec![C::default(); BINS];
+        for (j, &c) in self
+            .counts
+            .iter()
+            .enumerate()
+            .filter(|(_, &c)| c != C::default())
+        {
             let start = (self.base + j as f64) * self.width;
             counts[((start / width).floor() - base) as usize] += c;
         }
@@ -117,42 +142,51 @@ impl Sketch {
         };
     }
 
-    fn add(&mut self, values: &[f64], lo: f64, hi: f64) {
+    /// Makes the grid cover `[lo, hi]`, then returns `(1/width, base)` for [`Sketch::bin`].
+    fn prepare(&mut self, lo: f64, hi: f64) -> (f64, f64) {
         if !self.covers(lo, hi) {
             self.widen(lo, hi, self.width);
         }
         // 1/width is a power of two too (widths stay far from the subnormal range), so the
         // product is as exact as the division.
-        // `base` is an integer and `v·inv ≥ base`, so truncating the difference is the floor of
-        // `v·inv` minus `base` (and avoids a libm floor call on baseline x86-64).
-        let inv = 1.0 / self.width;
-        for &v in values {
-            let j = (v * inv - self.base) as usize;
-            self.counts[j.min(BINS - 1)] += 1;
-        }
+        (1.0 / self.width, self.base)
+    }
+
+    /// The bin of `v`, a value within the grid that [`Sketch::prepare`] made.
+    #[inline]
+    fn bin((inv, base): (f64, f64), v: f64) -> usize {
+        // `base` is an integer and `v·inv ≥ base`, so truncating the difference is the floor
+        // of `v·inv` minus `base`. Through i64 the cast is one instruction; to usize it
+        // saturates in several.
+        ((v * inv - base) as i64).clamp(0, BINS as i64 - 1) as usize
     }
 
     /// Starts of the first and last non-empty bins: what a coarser grid must cover. (The
     /// whole grid spans up to twice the data; covering it would coarsen merges for nothing.)
     fn occupied(&self) -> Option<(f64, f64)> {
-        let first = self.counts.iter().position(|&c| c > 0)?;
-        let last = self.counts.iter().rposition(|&c| c > 0)?;
+        let first = self.counts.iter().position(|&c| c != C::default())?;
+        let last = self.counts.iter().rposition(|&c| c != C::default())?;
         Some((
             (self.base + first as f64) * self.width,
             (self.base + last as f64) * self.width,
         ))
     }
 
-    fn merge(&mut self, other: &Self) {
+    fn merge<D: Count + Into<C>>(&mut self, other: &Sketch<D>) {
         let Some((other_lo, other_hi)) = other.occupied() else {
             return;
         };
         if other.width > self.width || !self.covers(other_lo, other_hi) {
             self.widen(other_lo, other_hi, other.width);
         }
-        for (j, &c) in other.counts.iter().enumerate().filter(|(_, &c)| c > 0) {
+        for (j, &c) in other
+            .counts
+            .iter()
+            .enumerate()
+            .filter(|(_, &c)| c != D::default())
+        {
             let start = (other.base + j as f64) * other.width;
-            self.counts[((start / self.width).floor() - self.base) as usize] += c;
+            self.counts[((start / self.width).floor() - self.base) as usize] += c.into();
         }
     }
 
@@ -166,7 +200,7 @@ impl Sketch {
             return max;
         }
         let mut seen = 0;
-        for (j, &c) in self.counts.iter().enumerate() {
+        for (j, c) in self.counts.iter().map(|&c| c.into()).enumerate() {
             if seen + c > k {
                 let frac = ((k - seen) as f64 + 0.5) / c as f64;
                 let v = (self.base + j as f64 + frac) * self.width;
@@ -180,7 +214,11 @@ impl Sketch {
 
 /// One dimension's running statistics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct Dim {
+#[serde(bound(
+    serialize = "C: Count + Serialize",
+    deserialize = "C: Count + Deserialize<'de>"
+))]
+struct Dim<C = u64> {
     count: u64,
     mean: f64,
     /// Sum of squared deviations from the mean.
@@ -190,7 +228,7 @@ struct Dim {
     min: f64,
     #[serde(deserialize_with = "or_neg_inf")]
     max: f64,
-    sketch: Option<Sketch>,
+    sketch: Option<Sketch<C>>,
 }
 
 fn or_inf<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
@@ -201,7 +239,7 @@ fn or_neg_inf<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f64
     Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NEG_INFINITY))
 }
 
-impl Dim {
+impl<C: Count> Dim<C> {
     const EMPTY: Self = Self {
         count: 0,
         mean: 0.0,
@@ -225,32 +263,17 @@ impl Dim {
         self.max = self.max.max(max);
     }
 
-    fn update(&mut self, values: &[f64]) {
-        if values.is_empty() {
-            return;
-        }
-        let n = values.len() as f64;
-        let (mut sum, mut lo, mut hi) = (0.0, f64::INFINITY, f64::NEG_INFINITY);
-        for &v in values {
-            sum += v;
-            lo = lo.min(v);
-            hi = hi.max(v);
-        }
-        let mean = sum / n;
-        // Two passes (mean, then squared deviations) keep the variance accurate for data far
-        // from zero; the block is in cache.
-        let m2 = values.iter().map(|v| (v - mean) * (v - mean)).sum();
-        self.merge_moments(values.len() as u64, mean, m2, lo, hi);
-        self.sketch
-            .get_or_insert_with(|| Sketch::new(lo, hi))
-            .add(values, lo, hi);
-    }
-
-    fn merge(&mut self, other: &Self) {
+    fn merge<D: Count + Into<C>>(&mut self, other: &Dim<D>) {
         self.merge_moments(other.count, other.mean, other.m2, other.min, other.max);
         match (&mut self.sketch, &other.sketch) {
             (Some(a), Some(b)) => a.merge(b),
-            (None, Some(b)) => self.sketch = Some(b.clone()),
+            (None, Some(b)) => {
+                self.sketch = Some(Sketch {
+                    width: b.width,
+                    base: b.base,
+                    counts: b.counts.iter().map(|&c| c.into()).collect(),
+                });
+            }
             _ => {}
         }
     }
@@ -272,6 +295,68 @@ impl Dim {
         }
         let hi = sketch.order_stat(k as u64 + 1, self.count, self.min, self.max);
         lo + frac * (hi - lo)
+    }
+}
+
+/// Adds rows `rows` of `x` to `dims` (one per value of a row), leaving out the values that
+/// `keep(flat index, dimension)` rejects.
+///
+/// Row by row, with one accumulator per dimension: the dimensions are independent chains, so
+/// the sums need no transposed copy to overlap. Two passes over the block (it is in cache):
+/// the mean first, then the squared deviations, which keeps the variance accurate for data far
+/// from zero, and the histogram.
+fn add_block<C: Count>(
+    dims: &mut [Dim<C>],
+    x: &[f64],
+    rows: std::ops::Range<usize>,
+    keep: impl Fn(usize, usize) -> bool,
+) {
+    let d = dims.len();
+    let block = &x[rows.start * d..rows.end * d];
+    let first = rows.start * d;
+    let mut n = vec![0_u64; d];
+    let mut sum = vec![0.0; d];
+    let mut lo = vec![f64::INFINITY; d];
+    let mut hi = vec![f64::NEG_INFINITY; d];
+    for (r, row) in block.chunks_exact(d).enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            if keep(first + r * d + j, j) {
+                n[j] += 1;
+                sum[j] += v;
+                // Values are finite here, so plain comparisons replace NaN-aware min/max.
+                lo[j] = if v < lo[j] { v } else { lo[j] };
+                hi[j] = if v > hi[j] { v } else { hi[j] };
+            }
+        }
+    }
+    let mean: Vec<f64> = sum
+        .iter()
+        .zip(&n)
+        .map(|(&s, &k)| s / k.max(1) as f64)
+        .collect();
+    let mut grids = vec![(0.0, 0.0); d];
+    let mut counts: Vec<&mut [C]> = Vec::with_capacity(d);
+    for (j, dim) in dims.iter_mut().enumerate() {
+        if n[j] == 0 {
+            counts.push(&mut []);
+            continue;
+        }
+        let sketch = dim.sketch.get_or_insert_with(|| Sketch::new(lo[j], hi[j]));
+        grids[j] = sketch.prepare(lo[j], hi[j]);
+        counts.push(&mut sketch.counts);
+    }
+    let mut m2 = vec![0.0; d];
+    for (r, row) in block.chunks_exact(d).enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            if keep(first + r * d + j, j) {
+                m2[j] += (v - mean[j]) * (v - mean[j]);
+                counts[j][Sketch::<C>::bin(grids[j], v)] += C::from(1);
+            }
+        }
+    }
+    drop(counts);
+    for (j, dim) in dims.iter_mut().enumerate() {
+        dim.merge_moments(n[j], mean[j], m2[j], lo[j], hi[j]);
     }
 }
 
@@ -398,27 +483,18 @@ impl NormStats {
             });
         }
         // Rows are split into fixed chunks (one partial state each, merged in order, so the
-        // result does not depend on the thread count) and read block by block, each block
-        // transposed once: every value is loaded from memory once, not once per dimension.
-        let partials: Vec<Vec<Dim>> = (0..n.div_ceil(CHUNK_ROWS).max(1))
+        // result does not depend on the thread count) and read block by block.
+        let partials: Vec<Vec<Dim<u32>>> = (0..n.div_ceil(CHUNK_ROWS).max(1))
             .into_par_iter()
             .map(|c| {
                 let rows = c * CHUNK_ROWS..((c + 1) * CHUNK_ROWS).min(n);
-                let mut dims = vec![Dim::EMPTY; d];
-                let mut cols: Vec<Vec<f64>> = vec![Vec::with_capacity(BLOCK_ROWS); d];
+                let mut dims = vec![Dim::<u32>::EMPTY; d];
                 for start in rows.clone().step_by(BLOCK_ROWS) {
-                    let end = (start + BLOCK_ROWS).min(rows.end);
-                    cols.iter_mut().for_each(Vec::clear);
-                    for r in start..end {
-                        let row = &x[r * d..(r + 1) * d];
-                        for (j, (col, &v)) in cols.iter_mut().zip(row).enumerate() {
-                            if mask.is_none() || included(r * d + j) {
-                                col.push(v);
-                            }
-                        }
-                    }
-                    for (dim, col) in dims.iter_mut().zip(&cols) {
-                        dim.update(col);
+                    let block = start..(start + BLOCK_ROWS).min(rows.end);
+                    match mask {
+                        None => add_block(&mut dims, x, block, |_, _| true),
+                        Some(m) if m.len() == d => add_block(&mut dims, x, block, |_, j| m[j]),
+                        Some(m) => add_block(&mut dims, x, block, |i, _| m[i]),
                     }
                 }
                 dims

@@ -65,6 +65,7 @@ fn paired_rows(
 }
 
 /// The end-effector pose (position, unit quaternion) an arm's state row describes.
+#[allow(clippy::inline_always)] // as arm_delta: a call would pass its pose through the stack
 #[inline(always)]
 fn state_pose(arm: &ResolvedArm, row: &[f64], t: usize) -> Result<(Vec3, Quat)> {
     match &arm.state {
@@ -199,6 +200,7 @@ pub fn to_unified(
 /// Written as straight-line code with no closures: a call that is not inlined passes its
 /// vectors through the stack as scalar stores read back as vector loads, and those
 /// store-forwarding stalls cost more than this arithmetic.
+#[allow(clippy::inline_always)] // measured: see the doc comment
 #[inline(always)]
 fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3, Quat)> {
     let (p, q) = state_pose(arm, s, t)?;

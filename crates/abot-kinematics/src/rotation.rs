@@ -224,6 +224,7 @@ pub fn quat_canonical(q: Quat) -> Quat {
 ///
 /// Always inlined: called, its quaternion and result cross the stack as scalar stores read
 /// back as vector loads, a store-forwarding stall that cost twice the arithmetic.
+#[allow(clippy::inline_always)] // measured: see the doc comment
 #[inline(always)]
 #[must_use]
 pub fn quat_to_rotvec_unit(q: Quat) -> Vec3 {
@@ -593,6 +594,7 @@ impl Repr {
     /// The scalar-last quaternion, the commonest source layout, is always inlined: returned
     /// from a call, the quaternion went through the stack as scalar stores read back as vector
     /// loads, a store-forwarding stall that cost more than the normalisation itself.
+    #[allow(clippy::inline_always)] // measured: see the doc comment
     #[inline(always)]
     pub fn to_quat(self, x: &[f64]) -> Result<Quat, Fault> {
         match self {
