@@ -190,7 +190,9 @@ pub(crate) fn split(cps: &[u32], mut word: impl FnMut(usize, usize)) {
 
 /// A left symbol with more merges than this gets a dense row in the encoder's table…
 const DENSE_FROM: u32 = 2;
-/// …up to this many entries in all (4 MiB), the symbols with the most merges first.
+/// …up to this many entries in all (1 MiB of `u16` ranks), the symbols with the most merges
+/// first. Ranks, not (rank, merged) pairs: at a quarter of the size the table stays in L2, and
+/// a miss there was the encoder's largest single cost.
 const DENSE_ENTRIES: usize = 1 << 19;
 
 /// Why a chunk's text cannot be encoded: a byte the vocabulary lacks (the crate would drop it).
@@ -214,8 +216,9 @@ pub(crate) struct Encoder {
     /// Symbols that start many merges (the zero coefficient's character above all) have a
     /// row of `dense` instead: per left symbol its row, or `u32::MAX`.
     row: Vec<u32>,
-    /// (rank, merged) by right symbol, one row per such left symbol (`u32::MAX`: no merge).
-    dense: Vec<(u32, u32)>,
+    /// Rank by right symbol, one row per such left symbol (`u16::MAX`: no merge). Empty when
+    /// the ranks do not fit in 16 bits.
+    dense: Vec<u16>,
     /// (left, right, merged) by rank (`u32::MAX` for ranks a later duplicate took over).
     by_rank: Vec<(u32, u32, u32)>,
     /// Every merge that uses a token ranks after every merge that makes it — true of merges
@@ -302,13 +305,18 @@ impl Encoder {
             .filter(|&a| first[a + 1] - first[a] > DENSE_FROM)
             .collect();
         heavy.sort_by_key(|&a| Reverse(first[a + 1] - first[a]));
-        heavy.truncate(DENSE_ENTRIES / n.max(1));
+        let rows = if merges.len() < usize::from(u16::MAX) {
+            DENSE_ENTRIES / n.max(1)
+        } else {
+            0
+        };
+        heavy.truncate(rows);
         let mut row = vec![u32::MAX; n];
-        let mut dense = vec![(u32::MAX, u32::MAX); heavy.len() * n];
+        let mut dense = vec![u16::MAX; heavy.len() * n];
         for (r, &a) in heavy.iter().enumerate() {
             row[a] = r as u32;
-            for &(b, rank, m) in &pairs[first[a] as usize..first[a + 1] as usize] {
-                dense[r * n + b as usize] = (rank, m);
+            for &(b, rank, _) in &pairs[first[a] as usize..first[a + 1] as usize] {
+                dense[r * n + b as usize] = rank as u16;
             }
         }
         // The latest rank that makes each token, against the earliest that uses it.
@@ -353,14 +361,14 @@ impl Encoder {
         })
     }
 
-    /// (rank, merged symbol) of the pair (a, b), if it merges.
+    /// The rank of the pair (a, b), if it merges.
     #[inline]
-    fn lookup(&self, a: u32, b: u32) -> Option<(u32, u32)> {
+    fn rank(&self, a: u32, b: u32) -> Option<u32> {
         let a = a as usize;
         let row = self.row[a];
         if row != u32::MAX {
-            let (rank, m) = self.dense[row as usize * self.ids.len() + b as usize];
-            return (rank != u32::MAX).then_some((rank, m));
+            let rank = self.dense[row as usize * self.ids.len() + b as usize];
+            return (rank != u16::MAX).then_some(u32::from(rank));
         }
         let of_a = &self.pairs[self.first[a] as usize..self.first[a + 1] as usize];
         let hit = if of_a.len() <= DENSE_FROM as usize {
@@ -370,7 +378,13 @@ impl Encoder {
                 .ok()
                 .map(|i| &of_a[i])
         };
-        hit.map(|&(_, rank, m)| (rank, m))
+        hit.map(|&(_, rank, _)| rank)
+    }
+
+    /// (rank, merged symbol) of the pair (a, b), if it merges.
+    #[inline]
+    fn lookup(&self, a: u32, b: u32) -> Option<(u32, u32)> {
+        self.rank(a, b).map(|r| (r, self.by_rank[r as usize].2))
     }
 
     /// Appends the ids of the text `cps` (code points) to `out`.
@@ -691,7 +705,7 @@ struct Queue<'a> {
 
 impl Queue<'_> {
     fn push(&mut self, a: u32, b: u32, pos: usize) {
-        if let Some((rank, _)) = self.merges.lookup(a, b) {
+        if let Some(rank) = self.merges.rank(a, b) {
             let r = rank as usize;
             self.entries.push((pos as u32, self.heads[r]));
             self.heads[r] = self.entries.len() as u32 - 1;
