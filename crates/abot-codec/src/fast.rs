@@ -595,12 +595,16 @@ impl FastTokenizer {
         dct.forward(x, d, &mut scratch.coeffs);
         scratch.cps.resize(x.len(), 0);
         // No early exit, so that the loop vectorises; a bad chunk is rare and re-checked.
+        // In floats, where the subtraction is exact for every value that passes, and the
+        // cast is of a value clamped into u32's range: integer casts and saturating arithmetic
+        // kept this loop from vectorising.
         let mut ok = true;
+        let min = self.min_token as f64;
         for (cp, &c) in scratch.cps.iter_mut().zip(&scratch.coeffs) {
             let r = round_half_even(c * self.scale);
-            let v = (r as i64).saturating_sub(self.min_token).max(0);
+            let v = (r - min).clamp(0.0, 2_097_152.0);
             // False for NaN too, which is what non-finite input becomes.
-            ok &= r.abs() <= EXACT && (v < 0xD800 || (0xE000..=0x10_FFFF).contains(&v));
+            ok &= r.abs() <= EXACT && (v < 55_296.0 || (57_344.0..=1_114_111.0).contains(&v));
             *cp = v as u32;
         }
         ok
