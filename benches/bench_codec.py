@@ -9,7 +9,13 @@ exact quantiles over the pooled array) and to_unified over a 1,000-step quaterni
 
 from __future__ import annotations
 
-import numpy as np
+import os
+
+# Neither side calls BLAS, but idle OpenBLAS workers that numpy starts spin after any BLAS call
+# and take a core from our pool on a 2-core machine (as in bench_fast.py).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation
 from timing import best
 
