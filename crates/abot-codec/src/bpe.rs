@@ -1284,6 +1284,44 @@ mod tests {
         }
     }
 
+    /// 65,536 merges: the ranks do not fit the dense table's `u16`, so every lookup goes
+    /// through the sorted per-symbol lists (binary search, 256 merges per left symbol).
+    #[test]
+    fn sparse_lookups_when_ranks_exceed_16_bits() {
+        let chars = byte_level_chars();
+        let mut vocab: HashMap<String, u32> =
+            (0..256).map(|b| (chars[b].to_string(), b as u32)).collect();
+        let mut state = 5;
+        let mut pairs: Vec<(usize, usize)> = (0..256)
+            .flat_map(|a| (0..256).map(move |b| (a, b)))
+            .collect();
+        // A shuffled rank order, so that rank and position in the lists differ.
+        for i in (1..pairs.len()).rev() {
+            pairs.swap(i, lcg(&mut state) as usize % (i + 1));
+        }
+        let merges: Vec<(String, String)> = pairs
+            .iter()
+            .map(|&(a, b)| (chars[a].to_string(), chars[b].to_string()))
+            .collect();
+        for (k, (a, b)) in merges.iter().enumerate() {
+            vocab.insert(format!("{a}{b}"), 256 + k as u32);
+        }
+        let json = serde_json::json!({"type": "BPE", "vocab": vocab, "merges": merges});
+        let mut tok = Tokenizer::new(serde_json::from_str::<BPE>(&json.to_string()).unwrap());
+        tok.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
+        let encoder = Encoder::new(&vocab, &merges, false).unwrap();
+        assert!(encoder.monotone && encoder.dense.is_empty());
+        let mut scratch = Scratch::default();
+        let alphabet: Vec<u32> = (0x61..=0x7A).collect();
+        for _ in 0..300 {
+            let t = runs_text(&mut state, &alphabet);
+            let expect = tok.encode_fast(as_string(&t).as_str(), false).unwrap();
+            let mut ids = Vec::new();
+            encoder.encode(&t, &mut scratch, &mut ids).unwrap();
+            assert_eq!(ids, expect.get_ids(), "{:?}", as_string(&t));
+        }
+    }
+
     /// Merges that a trainer would not write (a token used before it is made, and
     /// `ignore_merges`) go through the crate's heap order and give its ids.
     #[test]
