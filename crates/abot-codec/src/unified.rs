@@ -140,7 +140,7 @@ pub fn to_unified(
     // Each row ends in a chain of a square root, two divisions and a polynomial (the rotation
     // vector). Inside the row loop that chain stalls the next row; run separately over a block
     // the chains of consecutive rows overlap. Blocks go to the pool 8 at a time (256 rows, at
-    // ≈ 50 ns a row worth splitting already for a 1,000-step trajectory); the last block is
+    // ≈ 35 ns a row worth splitting already for a 1,000-step trajectory); the last block is
     // padded and cut off after.
     let blocks = n.div_ceil(BLOCK);
     let mut out = map_chunked(blocks, 14 * BLOCK, 8, |b, part| {
@@ -166,8 +166,8 @@ pub fn to_unified(
                 let (dp, dq) = match arm_delta(arm, a, s, t) {
                     Ok(step) => step,
                     Err(e) => {
-                        // The arms go one after the other: an earlier row may fail for an
-                        // earlier arm, and the first failing row is the one to report.
+                        // The arms go one after the other: an earlier row may still fail for
+                        // a later arm, and the first failing row is the one to report.
                         for t in first..t {
                             let (a, s) = row(t);
                             for arm in &spec.arms {
