@@ -228,25 +228,20 @@ pub fn quat_canonical(q: Quat) -> Quat {
 #[inline(always)]
 #[must_use]
 pub fn quat_to_rotvec_unit(q: Quat) -> Vec3 {
-    // q and −q are one rotation. The sign of w is random in real data, so the w > 0
-    // representative comes from copysign rather than a branch; only w = ±0 needs the tie-break.
-    let (q, sign) = if q[3] == 0.0 {
-        (quat_canonical(q), 1.0)
-    } else {
-        (q, 1.0_f64.copysign(q[3]))
-    };
+    let q = quat_canonical(q);
     let v = [q[0], q[1], q[2]];
     // |v| <= 1, so only underflow can happen, and only when θ is tiny: the series below then
     // gives 2v, which is exact to first order whatever `s` came out as.
     let s = dot3(v, v).sqrt();
-    let angle = 2.0 * atan2_first_quadrant(s, q[3].abs());
-    // For a unit quaternion |v| = sin(θ/2); dividing by it directly avoids a sin() call. Both
-    // are computed so that the choice is a select: small steps are common in real data.
-    let a2 = angle * angle;
-    let series = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0;
-    let direct = angle / s;
-    let scale = if angle <= SMALL_ANGLE { series } else { direct };
-    scale3(v, scale * sign)
+    let angle = 2.0 * atan2_first_quadrant(s, q[3]);
+    // For a unit quaternion |v| = sin(θ/2); dividing by it directly avoids a sin() call.
+    let scale = if angle <= SMALL_ANGLE {
+        let a2 = angle * angle;
+        2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0
+    } else {
+        angle / s
+    };
+    scale3(v, scale)
 }
 
 /// Unit quaternion of a rotation vector (any angle; w < 0 when θ > π, as scipy returns).
