@@ -275,3 +275,45 @@ def test_unavailable_rendering_says_what_to_install(tmp_path):
     assert run.returncode == 2, run.stderr[-2000:]
     assert "MUJOCO_GL='bogus' is not one of egl, osmesa, glfw" in run.stderr
     assert "apt-get install -y libosmesa6" in run.stderr
+
+
+def test_goal_marker_is_visible_at_64_pixels_and_changes_no_physics():
+    import warnings
+
+    import metaworld
+
+    from abot.sim import metaworld_suite as mw
+    from abot.sim.render import Renderer
+
+    env = mw.MetaWorldEnv("reach-v3", 3)
+    obs = env.reset()
+    model, data = env.physics
+    goal = model.site("goal").id
+    assert model.site_size[goal, 0] == mw.GOAL_MARKER_RADIUS
+    # The marker's pixels: the topview image with the marker hidden differs from the one with it.
+    r = Renderer(model, 64)
+    shown = r.render(data, "topview").astype(int)
+    rgba = model.site_rgba[goal].copy()
+    model.site_rgba[goal, 3] = 0.0
+    hidden = r.render(data, "topview").astype(int)
+    model.site_rgba[goal] = rgba
+    r.close()
+    assert (np.abs(shown - hidden).sum(-1) > 60).sum() >= 9  # ≥ 3×3 pixels
+
+    # MetaWorld's own env with the same seed steps through the same states.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        bench = metaworld.MT1("reach-v3", seed=3)
+    ref = bench.train_classes["reach-v3"]()
+    ref.set_task(bench.train_tasks[0])
+    ref._freeze_rand_vec, ref.seeded_rand_vec = False, True
+    ref.seed(3)
+    ref_obs = np.asarray(ref.reset()[0])
+    assert ref.model.site_size[ref.model.site("goal").id, 0] < mw.GOAL_MARKER_RADIUS
+    np.testing.assert_array_equal(obs, ref_obs)
+    act = env.expert()
+    for _ in range(40):
+        a = act(obs)
+        obs, _ = env.step(a)
+        ref_obs = np.asarray(ref.step(np.clip(a, -1, 1))[0])
+        np.testing.assert_array_equal(obs, ref_obs)

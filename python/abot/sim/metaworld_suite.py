@@ -88,6 +88,10 @@ INSTRUCTIONS: dict[str, str] = {
 
 # The corner views render upside down; abot.sim.render flips them.
 CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
+# MetaWorld draws the goal as a 2 cm sphere, one or two pixels in a 64×64 image, so a camera
+# policy could not see where reach, push or pick-place must go. It is drawn twice as large.
+# Sites have no physics and success is computed from positions: only the images change.
+GOAL_MARKER_RADIUS = 0.04
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -118,6 +122,10 @@ class MetaWorldEnv:
         self.env._freeze_rand_vec = False
         self.env.seeded_rand_vec = True
         self.env.seed(self.seed)
+        model = self.env.model
+        for i in range(model.nsite):
+            if model.site(i).name == "goal":
+                model.site_size[i, 0] = max(model.site_size[i, 0], GOAL_MARKER_RADIUS)
         self.instruction = INSTRUCTIONS[self.task]
         self.max_steps = MAX_STEPS
 
