@@ -1,5 +1,6 @@
 """Ablation: AML vs v-pred vs a-pred, for chunk lengths and Euler step counts, over seeds, on
-the simulated MetaWorld benchmark from images (camera + proprioception + instruction).
+a simulated benchmark from images (camera + proprioception + instruction): MetaWorld, or the
+bimanual ALOHA scenes (``--suite aloha`` with a UniACT dataset of ALOHA recordings).
 
 For every (prediction, horizon, seed) one policy is trained; each is evaluated closed-loop with
 every N. Results (resumable: finished cells are kept) go to ``OUT/results.jsonl``; the table
@@ -7,6 +8,7 @@ every N. Results (resumable: finished cells are kept) go to ``OUT/results.jsonl`
 to ``OUT/ablation.png``.
 
     python benches/ablate.py --data runs/demo/data/uniact --out runs/ablate
+    python benches/ablate.py --suite aloha --data runs/aloha/uniact --out runs/ablate-aloha
 """
 
 from __future__ import annotations
@@ -24,19 +26,23 @@ def main() -> None:
     from abot.policy.train import TrainConfig, train
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--data", required=True, help="a UniACT dataset of MetaWorld recordings")
+    ap.add_argument("--suite", choices=["metaworld", "aloha"], default="metaworld")
+    ap.add_argument("--data", required=True, help="a UniACT dataset of the suite's recordings")
     ap.add_argument("--out", default="runs/ablate")
     ap.add_argument("--predictions", nargs="*", default=["aml", "v_pred", "a_pred"])
     ap.add_argument("--horizons", nargs="*", type=int, default=[16, 30])
     ap.add_argument("--steps", nargs="*", type=int, default=[2, 4, 10])
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
-    ap.add_argument("--tasks", nargs="*", default=["door-open-v3", "drawer-close-v3",
-                                                   "window-close-v3"])  # fmt: skip
+    ap.add_argument("--tasks", nargs="*", help="default: MetaWorld's door-open, drawer-close and "
+                    "window-close (what the demo's policy solves); ALOHA's two")  # fmt: skip
     ap.add_argument("--episodes", type=int, default=3, help="per task and N")
     ap.add_argument("--size", default="tiny")
     ap.add_argument("--train-steps", type=int, default=600)  # batch 32
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
+    if not args.tasks:
+        args.tasks = (["door-open-v3", "drawer-close-v3", "window-close-v3"]
+                      if args.suite == "metaworld" else ["transfer-cube", "insertion"])  # fmt: skip
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = out / "results.jsonl"
@@ -58,13 +64,14 @@ def main() -> None:
         run = out / f"{pred}_h{h}_s{seed}"
         ckpt = train(replace(base, out=str(run), prediction=pred, horizon=h, seed=seed))
         for n in todo:
-            s = closed_loop(ckpt, "metaworld", tuple(args.tasks), args.episodes,
+            s = closed_loop(ckpt, args.suite, tuple(args.tasks), args.episodes,
                             run / f"eval_n{n}", steps=n, seed=seed, workers=args.workers,
                             progress=False)  # fmt: skip
             mae = validation_mae(ckpt, steps=n)["overall"]
             r = {"prediction": pred, "horizon": h, "seed": seed, "steps": n,
                  "success": s["overall"]["rate"], "episodes": s["overall"]["episodes"],
-                 "mae_pos": mae["mae_pos"], "mae_grip": mae["mae_grip"]}  # fmt: skip
+                 "mae_pos": mae["mae_pos"], "mae_rot": mae["mae_rot"],
+                 "mae_grip": mae["mae_grip"]}  # fmt: skip
             print(json.dumps(r), flush=True)
             with results.open("a") as f:
                 f.write(json.dumps(r) + "\n")
@@ -87,20 +94,21 @@ def write_table(rows: list[dict], out: Path) -> None:
         v = [r[key] for r in rows if (r["prediction"], r["horizon"], r["steps"]) == (p, h, n)]
         return float(np.mean(v)), float(np.std(v)), len(v)
 
-    lines = ["| prediction | chunk | " + " | ".join(f"success N={n}" for n in ns)
-             + " | " + " | ".join(f"MAE pos (mm) N={n}" for n in ns) + " |",
-             "|---|---|" + "---|" * (2 * len(ns))]  # fmt: skip
+    # Rotation MAE only where the suite rotates the hand (ALOHA; MetaWorld holds it fixed).
+    keys = [("success", "success"), ("mae_pos", "MAE pos (mm)")]
+    if all("mae_rot" in r for r in rows) and any(r["mae_rot"] > 0 for r in rows):
+        keys.append(("mae_rot", "MAE rot (mrad)"))
+    lines = ["| prediction | chunk | "
+             + " | ".join(f"{title} N={n}" for _, title in keys for n in ns) + " |",
+             "|---|---|" + "---|" * (len(keys) * len(ns))]  # fmt: skip
     for p in preds:
         for h in hs:
-            succ = [cell(p, h, n, "success") for n in ns]
-            mae = [cell(p, h, n, "mae_pos") for n in ns]
-            lines.append(
-                f"| {p} | {h} | "
-                + " | ".join(f"{m * 100:.0f} ± {s * 100:.0f} % ({k})" for m, s, k in succ)
-                + " | "
-                + " | ".join(f"{m * 1e3:.2f} ± {s * 1e3:.2f}" for m, s, _ in mae)
-                + " |"
-            )
+            cells = [f"{m * 100:.0f} ± {s * 100:.0f} % ({k})"
+                     for m, s, k in (cell(p, h, n, "success") for n in ns)]  # fmt: skip
+            for key, _ in keys[1:]:
+                cells += [f"{m * 1e3:.2f} ± {s * 1e3:.2f}"
+                          for m, s, _ in (cell(p, h, n, key) for n in ns)]  # fmt: skip
+            lines.append(f"| {p} | {h} | " + " | ".join(cells) + " |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     fig, axes = plt.subplots(1, len(hs), figsize=(5 * len(hs), 3.6), squeeze=False)
