@@ -325,9 +325,7 @@ def _load_weights(model: nn.Module, path: Path, ema: bool = False) -> None:
 
 
 @torch.no_grad()
-def validate_fast(
-    model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any
-) -> dict[str, Any]:
+def validate_fast(model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any) -> dict[str, Any]:
     """The FAST head on the validation frames: greedy tokens decoded by the tokenizer's
     relaxed decode; chunks that do not decode are counted (never scored as zero actions), the
     MAE (unified units) is over the ones that do."""
