@@ -111,17 +111,21 @@ def write_table(rows: list[dict], out: Path) -> None:
             lines.append(f"| {p} | {h} | " + " | ".join(cells) + " |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    fig, axes = plt.subplots(1, len(hs), figsize=(5 * len(hs), 3.6), squeeze=False)
-    for ax, h in zip(axes[0], hs, strict=True):
-        for p in preds:
-            m = [cell(p, h, n, "success") for n in ns]
-            ax.errorbar(ns, [x[0] for x in m], yerr=[x[1] for x in m], marker="o", capsize=3,
-                        label=p)  # fmt: skip
-        ax.set(xscale="log", xticks=ns, xticklabels=[str(n) for n in ns], ylim=(0, 1),
-               xlabel="Euler steps N", ylabel="closed-loop success",
-               title=f"chunk {h}")  # fmt: skip
-        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.legend()
+    # Success on top; the position MAE below, which separates the variants where success does not.
+    panels = [("success", "closed-loop success", 1.0), ("mae_pos", "validation MAE pos (mm)", 1e3)]
+    fig, axes = plt.subplots(2, len(hs), figsize=(5 * len(hs), 6.8), squeeze=False)
+    for row, (key, label, unit) in zip(axes, panels, strict=True):
+        for ax, h in zip(row, hs, strict=True):
+            for p in preds:
+                m = [cell(p, h, n, key) for n in ns]
+                ax.errorbar(ns, [x[0] * unit for x in m], yerr=[x[1] * unit for x in m],
+                            marker="o", capsize=3, label=p)  # fmt: skip
+            ax.set(xscale="log", xticks=ns, xticklabels=[str(n) for n in ns],
+                   xlabel="Euler steps N", ylabel=label, title=f"chunk {h}")  # fmt: skip
+            if key == "success":
+                ax.set_ylim(0, 1)
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.legend()
     fig.tight_layout()
     fig.savefig(out / "ablation.png", dpi=110)
 
