@@ -9,7 +9,8 @@
 use std::cmp::{Ordering, Reverse};
 use std::collections::{BinaryHeap, HashMap};
 use std::hash::{BuildHasherDefault, Hasher};
-use std::sync::OnceLock;
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::sync::{Arc, OnceLock};
 use tokenizers::utils::SysRegex;
 
 /// Multiply-mix hashing: keys are packed id pairs and short byte strings, and the maps are
@@ -119,9 +120,14 @@ fn bmp_classes() -> &'static [u8] {
     })
 }
 
+#[cfg(test)]
+fn class_of(cp: u32) -> Class {
+    class_in(bmp_classes(), cp)
+}
+
 #[inline]
-pub(crate) fn class_of(cp: u32) -> Class {
-    if let Some(&c) = bmp_classes().get(cp as usize) {
+fn class_in(bmp: &[u8], cp: u32) -> Class {
+    if let Some(&c) = bmp.get(cp as usize) {
         return CLASSES[usize::from(c)];
     }
     astral_class(cp)
@@ -144,7 +150,8 @@ fn astral_class(cp: u32) -> Class {
 /// leftmost-first as Oniguruma does, as `(start, end)` ranges that tile `cps`.
 pub(crate) fn split(cps: &[u32], mut word: impl FnMut(usize, usize)) {
     let n = cps.len();
-    let class = |i: usize| class_of(cps[i]);
+    let bmp = bmp_classes();
+    let class = |i: usize| class_in(bmp, cps[i]);
     let run = |mut i: usize, c: Class| {
         while i < n && class(i) == c {
             i += 1;
@@ -222,10 +229,13 @@ pub(crate) struct Encoder {
     /// (left, right, merged) by rank (`u32::MAX` for ranks a later duplicate took over).
     by_rank: Vec<(u32, u32, u32)>,
     /// Every merge that uses a token ranks after every merge that makes it — true of merges
-    /// learned in order, so that one pass over the ranks replaces the heap (see `merge_ranked`).
+    /// learned in order, and what the backtracking encoder needs: that undoing merges in
+    /// falling rank takes a token apart in the reverse of the order BPE built it.
     monotone: bool,
     /// With `ignore_merges`, whole pre-tokens found in the vocabulary (by their bytes).
     whole: Option<Fast<Box<[u8]>, u32>>,
+    /// The backtracking encoder, where the merges allow it (see [`Backtrack`]).
+    back: Option<Backtrack>,
 }
 
 /// A symbol of the text being merged; `next < 0` ends its word, `len == 0` marks it merged away.
@@ -242,16 +252,11 @@ struct Sym {
 pub(crate) struct Scratch {
     bytes: Vec<u8>,
     syms: Vec<Sym>,
-    runs: Vec<Run>,
-    /// The first run of each word (never absorbed: runs only join their left neighbour).
-    starts: Vec<u32>,
     heap: BinaryHeap<Reverse<(u32, u32, u32)>>,
-    /// Per rank, the head of its list of positions in `entries` (`u32::MAX`: empty).
-    heads: Vec<u32>,
-    /// (position, next entry) lists, one per rank.
-    entries: Vec<(u32, u32)>,
-    /// Ranks with a non-empty list.
-    pending: Vec<u64>,
+    /// The backtracking encoder's tokens so far, and per byte position whether an encoding
+    /// can still end there.
+    tokens: Vec<u32>,
+    open: Vec<u64>,
 }
 
 impl Encoder {
@@ -358,7 +363,17 @@ impl Encoder {
             by_rank,
             monotone,
             whole,
-        })
+            back: None,
+        }
+        .with_backtracking(vocab, &chars))
+    }
+
+    /// Adds the backtracking encoder, where the merges allow it.
+    fn with_backtracking(mut self, vocab: &HashMap<String, u32>, chars: &[char; 256]) -> Self {
+        if self.monotone && self.whole.is_none() {
+            self.back = Backtrack::new(&self, vocab, chars);
+        }
+        self
     }
 
     /// The rank of the pair (a, b), if it merges.
@@ -394,54 +409,117 @@ impl Encoder {
         scratch: &mut Scratch,
         out: &mut Vec<u32>,
     ) -> Result<(), Unspellable> {
-        let ranked = self.monotone && self.whole.is_none();
         let mut ok = true;
-        scratch.syms.clear();
-        scratch.runs.clear();
-        scratch.starts.clear();
         split(cps, |s, e| {
-            if !ok {
-                return;
-            }
-            if ranked {
-                ok = self.push_runs(&cps[s..e], scratch).is_ok();
-            } else {
-                let from = scratch.syms.len();
-                ok = self.push_word(&cps[s..e], scratch).is_ok();
-                if ok {
-                    self.merge_word(scratch, from, out);
+            ok = ok
+                && match &self.back {
+                    Some(back) => self.backtrack(back, &cps[s..e], scratch, out),
+                    None => self.merge_word(&cps[s..e], scratch, out),
                 }
-            }
+                .is_ok();
         });
-        if !ok {
+        if ok {
+            Ok(())
+        } else {
+            Err(Unspellable)
+        }
+    }
+
+    /// Appends the ids of one pre-token, found by backtracking: the longest token that
+    /// matches next, unless it cannot follow the last one (then shorter ones, and where none
+    /// fits, the last token is taken back). Each position where no encoding of the rest can
+    /// start is marked, so no position is tried twice and the walk stays linear.
+    fn backtrack(
+        &self,
+        back: &Backtrack,
+        cps: &[u32],
+        scratch: &mut Scratch,
+        out: &mut Vec<u32>,
+    ) -> Result<(), Unspellable> {
+        let Scratch {
+            bytes,
+            tokens,
+            open,
+            ..
+        } = scratch;
+        bytes.clear();
+        for &cp in cps {
+            if cp < 0x80 {
+                bytes.push(cp as u8);
+            } else {
+                let ch = char::from_u32(cp).ok_or(Unspellable)?;
+                bytes.extend_from_slice(ch.encode_utf8(&mut [0; 4]).as_bytes());
+            }
+        }
+        if bytes
+            .iter()
+            .any(|&b| self.byte_ids[usize::from(b)] == u32::MAX)
+        {
             return Err(Unspellable);
         }
-        if ranked {
-            self.merge_ranked(scratch);
-            for &start in &scratch.starts {
-                let mut i = start as i32;
-                while i >= 0 {
-                    let run = scratch.runs[i as usize];
-                    out.extend(std::iter::repeat_n(
-                        self.ids[run.c as usize],
-                        run.n as usize,
-                    ));
-                    i = run.next;
+        let n = bytes.len();
+        open.clear();
+        open.resize(n / 64 + 1, u64::MAX);
+        tokens.clear();
+        let mut pos = 0;
+        let mut next = back.longest(bytes, 0);
+        while pos < n {
+            let last = tokens.last().copied();
+            let mut t = next;
+            loop {
+                let end = pos + back.len[t as usize] as usize;
+                let fits = open[end / 64] >> (end % 64) & 1 == 1;
+                if fits && last.is_none_or(|l| back.follows(self, l, t)) {
+                    tokens.push(t);
+                    pos = end;
+                    if pos < n {
+                        next = back.longest(bytes, pos);
+                    }
+                    break;
+                }
+                t = back.shorter[t as usize];
+                if t == u32::MAX {
+                    // Nothing fits here: drop the last token and try its shorter prefixes.
+                    open[pos / 64] &= !(1 << (pos % 64));
+                    let last = tokens.pop().expect("a single byte always follows");
+                    pos -= back.len[last as usize] as usize;
+                    next = last;
+                    break;
                 }
             }
         }
+        out.extend(tokens.iter().map(|&t| self.ids[t as usize]));
         Ok(())
     }
 
-    /// Appends a pre-token's bytes as symbols of one word (linked only within it).
-    fn push_word(&self, cps: &[u32], scratch: &mut Scratch) -> Result<(), Unspellable> {
-        let bytes = &mut scratch.bytes;
-        bytes.clear();
+    /// Appends the ids of one pre-token, merged with the crate's heap: for merges that the
+    /// backtracking encoder does not take.
+    fn merge_word(
+        &self,
+        cps: &[u32],
+        scratch: &mut Scratch,
+        out: &mut Vec<u32>,
+    ) -> Result<(), Unspellable> {
+        scratch.bytes.clear();
         for &cp in cps {
             let ch = char::from_u32(cp).ok_or(Unspellable)?;
-            bytes.extend_from_slice(ch.encode_utf8(&mut [0; 4]).as_bytes());
+            scratch
+                .bytes
+                .extend_from_slice(ch.encode_utf8(&mut [0; 4]).as_bytes());
         }
-        let from = scratch.syms.len() as i32;
+        self.merge_bytes(scratch, out)
+    }
+
+    /// `merge_word` on the bytes in `scratch.bytes`.
+    fn merge_bytes(&self, scratch: &mut Scratch, out: &mut Vec<u32>) -> Result<(), Unspellable> {
+        let Scratch {
+            bytes, syms, heap, ..
+        } = scratch;
+        if let Some(id) = self.whole.as_ref().and_then(|w| w.get(bytes.as_slice())) {
+            out.push(*id);
+            return Ok(());
+        }
+        syms.clear();
         let last = bytes.len() as i32 - 1;
         for (i, &b) in bytes.iter().enumerate() {
             let c = self.byte_ids[usize::from(b)];
@@ -449,156 +527,16 @@ impl Encoder {
                 return Err(Unspellable);
             }
             let i = i as i32;
-            scratch.syms.push(Sym {
+            syms.push(Sym {
                 c,
-                prev: if i == 0 { -1 } else { from + i - 1 },
-                next: if i == last { -1 } else { from + i + 1 },
+                prev: i - 1,
+                next: if i == last { -1 } else { i + 1 },
                 len: 1,
             });
         }
-        Ok(())
-    }
-
-    /// Appends a pre-token's bytes as one word of maximal runs of equal symbols.
-    fn push_runs(&self, cps: &[u32], scratch: &mut Scratch) -> Result<(), Unspellable> {
-        let Scratch { runs, starts, .. } = scratch;
-        let head = runs.len();
-        starts.push(head as u32);
-        let mut buf = [0; 4];
-        for &cp in cps {
-            // FAST's text is mostly ASCII: the zero coefficient and its neighbours.
-            let bytes = if cp < 0x80 {
-                buf[0] = cp as u8;
-                &buf[..1]
-            } else {
-                let ch = char::from_u32(cp).ok_or(Unspellable)?;
-                ch.encode_utf8(&mut buf).as_bytes()
-            };
-            for &b in bytes {
-                let c = self.byte_ids[usize::from(b)];
-                if c == u32::MAX {
-                    return Err(Unspellable);
-                }
-                let i = runs.len();
-                if i > head && runs[i - 1].c == c {
-                    runs[i - 1].n += 1;
-                    continue;
-                }
-                if i > head {
-                    runs[i - 1].next = i as i32;
-                }
-                let prev = if i > head { i as i32 - 1 } else { -1 };
-                runs.push(Run {
-                    c,
-                    n: 1,
-                    prev,
-                    next: -1,
-                });
-            }
-        }
-        Ok(())
-    }
-
-    /// All words of a chunk at once, rank by rank, on runs of equal symbols. With monotone
-    /// merges the crate's heap pops ranks in increasing order (a merge only creates pairs of
-    /// later rank) and words never interact, so the words can go together, one rank at a time.
-    /// Within a rank, a pair of distinct symbols sits at a boundary between two runs and never
-    /// overlaps another; a pair of equal symbols merges a run of n of them left to right, into
-    /// ⌊n/2⌋ merged symbols and, for odd n, one left over. A long run of the zero coefficient
-    /// thus costs a few steps, not one per byte.
-    fn merge_ranked(&self, scratch: &mut Scratch) {
-        let Scratch {
-            runs,
-            heads,
-            entries,
-            pending,
-            ..
-        } = scratch;
-        if heads.len() != self.by_rank.len() {
-            *heads = vec![u32::MAX; self.by_rank.len()];
-            *pending = vec![0; self.by_rank.len().div_ceil(64)];
-        }
-        entries.clear();
-        let mut queue = Queue {
-            merges: self,
-            heads,
-            entries,
-            pending,
-        };
-        for i in 0..runs.len() {
-            queue.within(runs, i);
-            queue.after(runs, i);
-        }
-        let mut word = 0;
-        while word < queue.pending.len() {
-            let bits = queue.pending[word];
-            if bits == 0 {
-                word += 1;
-                continue;
-            }
-            let r = word * 64 + bits.trailing_zeros() as usize;
-            queue.pending[word] &= bits - 1;
-            let (a, b, new) = self.by_rank[r];
-            // Merging only queues pairs of later ranks, so this list stays as it is.
-            let mut e = std::mem::replace(&mut queue.heads[r], u32::MAX);
-            while e != u32::MAX {
-                let (pos, next) = queue.entries[e as usize];
-                e = next;
-                let pos = pos as usize;
-                let run = runs[pos];
-                if a == b {
-                    if run.c != a || run.n < 2 {
-                        continue;
-                    }
-                    runs[pos].c = new;
-                    runs[pos].n = run.n / 2;
-                    if run.n % 2 == 1 {
-                        let j = insert_after(runs, pos, a);
-                        queue.after(runs, j);
-                    }
-                    queue.settle(runs, pos);
-                } else {
-                    if run.n == 0 || run.c != a || run.next < 0 {
-                        continue;
-                    }
-                    let q = run.next as usize;
-                    if runs[q].c != b {
-                        continue;
-                    }
-                    let x = if run.n == 1 {
-                        runs[pos].c = new;
-                        pos
-                    } else {
-                        runs[pos].n -= 1;
-                        insert_after(runs, pos, new)
-                    };
-                    if runs[q].n == 1 {
-                        unlink(runs, q);
-                    } else {
-                        runs[q].n -= 1;
-                    }
-                    queue.settle(runs, x);
-                }
-            }
-        }
-    }
-
-    /// One word (the symbols from `from` on) with the crate's heap, for merges that are not
-    /// monotone; its ids are appended to `out` and its symbols dropped.
-    fn merge_word(&self, scratch: &mut Scratch, from: usize, out: &mut Vec<u32>) {
-        let Scratch { syms, heap, .. } = scratch;
-        if let Some(id) = self
-            .whole
-            .as_ref()
-            .and_then(|w| w.get(scratch.bytes.as_slice()))
-        {
-            out.push(*id);
-            syms.truncate(from);
-            return;
-        }
         // A min-heap on (rank, position), as `tokenizers` keeps it.
         heap.clear();
-        for i in from..syms.len() - 1 {
+        for i in 0..syms.len().saturating_sub(1) {
             if let Some((rank, new)) = self.lookup(syms[i].c, syms[i + 1].c) {
                 heap.push(Reverse((rank, i as u32, new)));
             }
@@ -621,12 +559,11 @@ impl Encoder {
             }
         }
         out.extend(
-            syms[from..]
-                .iter()
+            syms.iter()
                 .filter(|s| s.len != 0)
                 .map(|s| self.ids[s.c as usize]),
         );
-        syms.truncate(from);
+        Ok(())
     }
 }
 
@@ -655,102 +592,250 @@ fn merge_right(syms: &mut [Sym], pos: usize, new: u32) -> [Option<(usize, u32, u
     [before, after]
 }
 
-/// A run of `n` equal symbols of one word (`n == 0`: absorbed into its left neighbour);
-/// `prev` and `next` link the runs of a word, −1 at its ends.
+/// The backtracking encoder of GitHub's `bpe` crate, rebuilt on this encoder's ranks. BPE's
+/// output is the one sequence of tokens in which every token is its own encoding and every two
+/// neighbours are the encoding of their concatenation; so the encoder can go left to right,
+/// taking the longest token that follows the last one. It needs every token made by one merge
+/// only (else which merge made it depends on the text), and monotone merges; other merges go
+/// to the crate's heap. Tokens that are not their own encoding never appear and are left out.
+#[derive(Clone)]
+struct Backtrack {
+    /// Per byte its column in the trie (0: in no token).
+    column: [u16; 256],
+    /// Trie of the tokens' bytes as a double array: the child of the node in slot `s` by
+    /// column `c` is slot `slots[s].base + c` if that slot's owner is `s`. A dense table
+    /// (nodes × columns) was 2 MiB for a FAST vocabulary of 1,024 and missed the cache at
+    /// every byte; this is a few tens of KiB.
+    slots: Vec<Slot>,
+    /// Per token: its length in bytes, the longest token that is a proper prefix of it
+    /// (`u32::MAX`: none), and the merge that made it — (left, right, rank + 1), 0 for a byte.
+    len: Vec<u32>,
+    shorter: Vec<u32>,
+    made: Vec<(u32, u32, u32)>,
+    /// Per pair of tokens two bits, filled as pairs come up: known, and whether the second
+    /// follows the first. Shared by clones; empty for vocabularies above `MEMO_TOKENS`.
+    memo: Arc<[AtomicU64]>,
+}
+
+/// A slot of `Backtrack`'s trie: where its children start, its parent's slot (`u32::MAX`:
+/// free) and the token it spells (`u32::MAX`: none).
 #[derive(Clone, Copy)]
-struct Run {
-    c: u32,
-    n: u32,
-    prev: i32,
-    next: i32,
+struct Slot {
+    base: u32,
+    owner: u32,
+    token: u32,
 }
 
-/// Inserts a run of one `c` after `pos` and returns its index.
-fn insert_after(runs: &mut Vec<Run>, pos: usize, c: u32) -> usize {
-    let j = runs.len();
-    let next = runs[pos].next;
-    runs.push(Run {
-        c,
-        n: 1,
-        prev: pos as i32,
-        next,
-    });
-    runs[pos].next = j as i32;
-    if next >= 0 {
-        runs[next as usize].prev = j as i32;
-    }
-    j
-}
+/// The largest vocabulary whose pairs `Backtrack` remembers (2 bits a pair: 4 MiB).
+const MEMO_TOKENS: usize = 4096;
 
-/// Takes run `i` out of its word's list (its symbols were merged or absorbed).
-fn unlink(runs: &mut [Run], i: usize) {
-    let Run { prev, next, .. } = runs[i];
-    if prev >= 0 {
-        runs[prev as usize].next = next;
-    }
-    if next >= 0 {
-        runs[next as usize].prev = prev;
-    }
-    runs[i].n = 0;
-}
-
-/// The pending pairs of `merge_ranked`: per rank, a list of run positions. An entry only says
-/// where to look; it is checked against the runs when its rank comes up.
-struct Queue<'a> {
-    merges: &'a Encoder,
-    heads: &'a mut [u32],
-    entries: &'a mut Vec<(u32, u32)>,
-    pending: &'a mut [u64],
-}
-
-impl Queue<'_> {
-    fn push(&mut self, a: u32, b: u32, pos: usize) {
-        if let Some(rank) = self.merges.rank(a, b) {
-            let r = rank as usize;
-            self.entries.push((pos as u32, self.heads[r]));
-            self.heads[r] = self.entries.len() as u32 - 1;
-            self.pending[r / 64] |= 1 << (r % 64);
+impl Backtrack {
+    /// `None` where a token is made by two merges, or where the dense trie it starts from
+    /// would pass 4 M entries (32 MiB; a FAST vocabulary of 1,024 needs about half a million).
+    fn new(enc: &Encoder, vocab: &HashMap<String, u32>, chars: &[char; 256]) -> Option<Self> {
+        let n = enc.ids.len();
+        let mut made = vec![(u32::MAX, u32::MAX, 0u32); n];
+        for (rank, &(a, b, m)) in enc.by_rank.iter().enumerate() {
+            if a == u32::MAX {
+                continue;
+            }
+            if made[m as usize].2 != 0 {
+                return None;
+            }
+            made[m as usize] = (a, b, rank as u32 + 1);
         }
-    }
-
-    /// The pair inside run `i`, if it holds two or more symbols.
-    fn within(&mut self, runs: &[Run], i: usize) {
-        if runs[i].n >= 2 {
-            self.push(runs[i].c, runs[i].c, i);
+        let mut byte_of = HashMap::with_capacity(256);
+        for (b, c) in chars.iter().enumerate() {
+            byte_of.insert(*c, b as u8);
         }
-    }
-
-    /// The pair across the boundary after run `i`.
-    fn after(&mut self, runs: &[Run], i: usize) {
-        if runs[i].next >= 0 {
-            self.push(runs[i].c, runs[runs[i].next as usize].c, i);
+        let mut bytes: Vec<Option<Vec<u8>>> = vec![None; n];
+        for (t, &id) in vocab {
+            let i = enc.ids.binary_search(&id).ok()?;
+            bytes[i] = t.chars().map(|c| byte_of.get(&c).copied()).collect();
         }
-    }
-
-    /// Run `x` has just changed: it joins a neighbour holding the same symbol (runs stay
-    /// maximal, so a pair of equal symbols is always inside one run), and the pairs around it
-    /// are queued.
-    fn settle(&mut self, runs: &mut [Run], x: usize) {
-        let mut s = x;
-        let prev = runs[x].prev;
-        if prev >= 0 {
-            let p = prev as usize;
-            if runs[p].c == runs[x].c {
-                runs[p].n += runs[x].n;
-                unlink(runs, x);
-                s = p;
-            } else {
-                self.after(runs, p);
+        let memo = if n <= MEMO_TOKENS {
+            (0..(n * n).div_ceil(32))
+                .map(|_| AtomicU64::new(0))
+                .collect()
+        } else {
+            Arc::from([])
+        };
+        let mut back = Self {
+            column: [0; 256],
+            slots: Vec::new(),
+            len: bytes
+                .iter()
+                .map(|b| b.as_ref().map_or(0, |b| b.len() as u32))
+                .collect(),
+            shorter: vec![u32::MAX; n],
+            made,
+            memo,
+        };
+        // Which tokens are their own encoding: a byte is; a merged token is when its two
+        // halves are and they meet as themselves — `follows` with the merge's own rank as
+        // the limit, in rank order so the halves are known first.
+        let mut own = vec![false; n];
+        for (t, b) in bytes.iter().enumerate() {
+            own[t] = b.as_ref().is_some_and(|b| b.len() == 1) && back.made[t].2 == 0;
+        }
+        for &(a, b, m) in &enc.by_rank {
+            if a != u32::MAX && bytes[m as usize].is_some() {
+                let limit = back.made[m as usize].2 - 1;
+                own[m as usize] =
+                    own[a as usize] && own[b as usize] && back.follows_below(enc, a, b, limit);
             }
         }
-        let next = runs[s].next;
-        if next >= 0 && runs[next as usize].c == runs[s].c {
-            runs[s].n += runs[next as usize].n;
-            unlink(runs, next as usize);
+        let mut order: Vec<usize> = (0..n).filter(|&t| own[t]).collect();
+        order.sort_by(|&x, &y| bytes[x].cmp(&bytes[y]));
+        let mut columns = 1;
+        for &t in &order {
+            for &b in bytes[t].as_ref()? {
+                if back.column[usize::from(b)] == 0 {
+                    back.column[usize::from(b)] = columns as u16;
+                    columns += 1;
+                }
+            }
         }
-        self.within(runs, s);
-        self.after(runs, s);
+        // A dense trie first, (child node, token) by node and column, for the prefixes; then
+        // the double array.
+        let mut child = vec![(0, u32::MAX); columns];
+        let mut nodes = 1;
+        for &t in &order {
+            let mut node = 0;
+            let mut prefix = u32::MAX;
+            let mut at = 0;
+            for &b in bytes[t].as_ref()? {
+                at = node * columns + usize::from(back.column[usize::from(b)]);
+                if child[at].0 == 0 {
+                    if (nodes + 1) * columns > 1 << 22 {
+                        return None;
+                    }
+                    child[at].0 = nodes as u32;
+                    child.resize((nodes + 1) * columns, (0, u32::MAX));
+                    nodes += 1;
+                }
+                if child[at].1 != u32::MAX {
+                    prefix = child[at].1;
+                }
+                node = child[at].0 as usize;
+            }
+            child[at].1 = t as u32;
+            back.shorter[t] = prefix;
+        }
+        back.slots = double_array(&child, columns);
+        Some(back)
     }
+
+    /// The longest token that `bytes[pos..]` starts with (a single byte at least).
+    #[inline]
+    fn longest(&self, bytes: &[u8], pos: usize) -> u32 {
+        let mut s = 0;
+        let mut base = self.slots[0].base;
+        let mut best = u32::MAX;
+        for &b in &bytes[pos..] {
+            let next = base as usize + usize::from(self.column[usize::from(b)]);
+            let slot = self.slots[next];
+            if slot.owner as usize != s {
+                break;
+            }
+            if slot.token != u32::MAX {
+                best = slot.token;
+            }
+            (s, base) = (next, slot.base);
+        }
+        best
+    }
+
+    /// Whether BPE encodes the bytes of `a` then `b` as `a`, `b`.
+    #[inline]
+    fn follows(&self, enc: &Encoder, a: u32, b: u32) -> bool {
+        if self.memo.is_empty() {
+            return self.follows_below(enc, a, b, u32::MAX);
+        }
+        let i = (a as usize * self.len.len() + b as usize) * 2;
+        let (word, bit) = (&self.memo[i / 64], i % 64);
+        let known = word.load(Relaxed) >> bit;
+        if known & 1 == 1 {
+            return known & 2 == 2;
+        }
+        let follows = self.follows_below(enc, a, b, u32::MAX);
+        word.fetch_or((1 | u64::from(follows) << 1) << bit, Relaxed);
+        follows
+    }
+
+    /// Whether BPE, run on the bytes of `a` then `b`, reaches `a`, `b` with no merge of rank
+    /// below `limit` across the boundary. The merges that made `a` and `b` are undone, the
+    /// later first: while the left side ends in a symbol the last undone merge made, a merge
+    /// across of lower rank would have come first; on the right side, one of equal rank too,
+    /// as BPE takes the leftmost of equal pairs.
+    fn follows_below(&self, enc: &Encoder, mut a: u32, mut b: u32, mut limit: u32) -> bool {
+        loop {
+            if enc.rank(a, b).is_some_and(|r| r < limit) {
+                return false;
+            }
+            let (ma, mb) = (self.made[a as usize], self.made[b as usize]);
+            if ma.2 > mb.2 {
+                limit = ma.2 - 1;
+                a = ma.1;
+            } else if mb.2 > 0 {
+                limit = mb.2;
+                b = mb.0;
+            } else {
+                return true;
+            }
+        }
+    }
+}
+
+/// The double array of a dense trie (`child[node * columns + column]`, see `Backtrack::new`):
+/// nodes in breadth-first order, each one's children at the first base where all of them fit.
+/// Padded so that every base plus every column is a slot.
+fn double_array(child: &[(u32, u32)], columns: usize) -> Vec<Slot> {
+    const FREE: Slot = Slot {
+        base: 0,
+        owner: u32::MAX,
+        token: u32::MAX,
+    };
+    let mut slots = vec![FREE; columns];
+    // The root's slot is taken (no child can be placed there: every column is at least 1).
+    slots[0].owner = 0;
+    let mut queue = std::collections::VecDeque::from([(0usize, 0usize)]);
+    let mut first_free = 1usize;
+    let mut kids = Vec::new();
+    while let Some((node, s)) = queue.pop_front() {
+        kids.clear();
+        for c in 1..columns {
+            let (next, token) = child[node * columns + c];
+            if next != 0 {
+                kids.push((c, next as usize, token));
+            }
+        }
+        let Some(&(c0, ..)) = kids.first() else {
+            continue;
+        };
+        let free = |slots: &[Slot], i: usize| slots.get(i).is_none_or(|x| x.owner == u32::MAX);
+        let mut base = first_free.saturating_sub(c0);
+        while !kids.iter().all(|&(c, ..)| free(&slots, base + c)) {
+            base += 1;
+        }
+        let end = base + kids.last().map_or(0, |k| k.0) + 1;
+        if slots.len() < end + columns {
+            slots.resize(end + columns, FREE);
+        }
+        slots[s].base = base as u32;
+        for &(c, node, token) in &kids {
+            slots[base + c] = Slot {
+                base: 0,
+                owner: s as u32,
+                token,
+            };
+            queue.push_back((node, base + c));
+        }
+        while !free(&slots, first_free) {
+            first_free += 1;
+        }
+    }
+    slots
 }
 
 /// A trained BPE: tokens by id, and the merges in the order the trainer made them (a pair can
@@ -1178,21 +1263,32 @@ mod tests {
 
             let encoder =
                 Encoder::new(&theirs.get_vocab(false), &merges_of(&theirs), false).unwrap();
+            assert!(encoder.back.is_some(), "band {band}");
             let fresh = corpus(&mut state, 100, len, band, zero);
             let mut scratch = Scratch::default();
-            for t in texts.iter().take(100).chain(&fresh) {
-                let expect = theirs.encode_fast(as_string(t).as_str(), false).unwrap();
-                let mut ids = Vec::new();
-                encoder.encode(t, &mut scratch, &mut ids).unwrap();
-                assert_eq!(ids, expect.get_ids(), "band {band}");
+            for encoder in [&encoder, &heap_only(&encoder)] {
+                for t in texts.iter().take(100).chain(&fresh) {
+                    let expect = theirs.encode_fast(as_string(t).as_str(), false).unwrap();
+                    let mut ids = Vec::new();
+                    encoder.encode(t, &mut scratch, &mut ids).unwrap();
+                    assert_eq!(ids, expect.get_ids(), "band {band}");
+                }
             }
+        }
+    }
+
+    /// The same merges, always through the crate's heap.
+    fn heap_only(encoder: &Encoder) -> Encoder {
+        Encoder {
+            back: None,
+            ..encoder.clone()
         }
     }
 
     /// Tokens, merges in rank order, and the code points to write texts with.
     type HandMade<'a> = (&'a [&'a str], &'a [(&'a str, &'a str)], &'a [u32]);
 
-    /// Texts of a few symbols in long runs, where the run-length merge does its work.
+    /// Texts of a few symbols in long runs: many equal pairs, of which BPE merges the leftmost.
     fn runs_text(state: &mut u64, alphabet: &[u32]) -> Vec<u32> {
         let mut t = Vec::new();
         for _ in 0..=lcg(state) % 30 {
@@ -1212,46 +1308,71 @@ mod tests {
             let strings: Vec<String> = texts.iter().map(|t| as_string(t)).collect();
             let tok = crate_fit(&strings, 0x80, vocab);
             let encoder = Encoder::new(&tok.get_vocab(false), &merges_of(&tok), false).unwrap();
-            assert!(encoder.monotone);
+            assert!(encoder.monotone && encoder.back.is_some());
+            let heap = heap_only(&encoder);
             let mut scratch = Scratch::default();
             for _ in 0..500 {
                 let t = runs_text(&mut state, alphabet);
                 let expect = tok.encode_fast(as_string(&t).as_str(), false).unwrap();
-                let mut ids = Vec::new();
-                encoder.encode(&t, &mut scratch, &mut ids).unwrap();
-                assert_eq!(ids, expect.get_ids(), "{:?}", as_string(&t));
+                for encoder in [&encoder, &heap] {
+                    let mut ids = Vec::new();
+                    encoder.encode(&t, &mut scratch, &mut ids).unwrap();
+                    assert_eq!(ids, expect.get_ids(), "{:?}", as_string(&t));
+                }
             }
         }
-        // Hand-made monotone merges: one token made from two different pairs, and a merge
-        // whose pairs are queued right to left, so that merging puts a symbol next to a run of
-        // the same symbol on either side.
-        let sets: [HandMade; 2] = [
+        // Hand-made monotone merges: one token made from two different pairs (which the
+        // backtracking encoder leaves to the heap); a merge that puts a symbol next to a run of
+        // the same symbol on either side; and the `bpe` crate's example of a text whose
+        // longest tokens are wrong — `abab` is `ab ab`, `ababc` is `ab a bc`.
+        let sets: [(HandMade, bool); 3] = [
             (
-                &[
-                    "a", "b", "aa", "aaa", "aaaa", "ab", "baa", "aaaab", "aaab", "bb",
-                ],
-                &[
-                    ("a", "a"),
-                    ("b", "b"),
-                    ("a", "b"),
-                    ("aa", "a"),
-                    ("a", "aa"),
-                    ("b", "aa"),
-                    ("aa", "ab"),
-                    ("aaa", "b"),
-                    ("aaa", "a"),
-                    ("aa", "aa"),
-                    ("aaaa", "b"),
-                ],
-                &[0x61, 0x62],
+                (
+                    &[
+                        "a", "b", "aa", "aaa", "aaaa", "ab", "baa", "aaaab", "aaab", "bb",
+                    ],
+                    &[
+                        ("a", "a"),
+                        ("b", "b"),
+                        ("a", "b"),
+                        ("aa", "a"),
+                        ("a", "aa"),
+                        ("b", "aa"),
+                        ("aa", "ab"),
+                        ("aaa", "b"),
+                        ("aaa", "a"),
+                        ("aa", "aa"),
+                        ("aaaa", "b"),
+                    ],
+                    &[0x61, 0x62],
+                ),
+                false,
             ),
             (
-                &["a", "d", "e", "de", "ade", "adeade", "ee"],
-                &[("d", "e"), ("a", "de"), ("ade", "ade"), ("e", "e")],
-                &[0x61, 0x64, 0x65],
+                (
+                    &["a", "d", "e", "de", "ade", "adeade", "ee"],
+                    &[("d", "e"), ("a", "de"), ("ade", "ade"), ("e", "e")],
+                    &[0x61, 0x64, 0x65],
+                ),
+                true,
+            ),
+            (
+                (
+                    &["a", "b", "c", "ab", "ba", "bc", "abc", "babc", "ababc"],
+                    &[
+                        ("a", "b"),
+                        ("b", "a"),
+                        ("b", "c"),
+                        ("a", "bc"),
+                        ("b", "abc"),
+                        ("a", "babc"),
+                    ],
+                    &[0x61, 0x62, 0x63],
+                ),
+                true,
             ),
         ];
-        for (tokens, merges, alphabet) in sets {
+        for ((tokens, merges, alphabet), backtracks) in sets {
             let vocab: HashMap<String, u32> = tokens
                 .iter()
                 .enumerate()
@@ -1266,6 +1387,8 @@ mod tests {
             tok.with_pre_tokenizer(Some(ByteLevel::new(false, true, true)));
             let encoder = Encoder::new(&vocab, &merges, false).unwrap();
             assert!(encoder.monotone);
+            assert_eq!(encoder.back.is_some(), backtracks, "{tokens:?}");
+            let heap = heap_only(&encoder);
             let mut scratch = Scratch::default();
             let mut texts: Vec<Vec<u32>> =
                 (0..3000).map(|_| runs_text(&mut state, alphabet)).collect();
@@ -1277,10 +1400,93 @@ mod tests {
             }));
             for t in texts {
                 let expect = tok.encode_fast(as_string(&t).as_str(), false).unwrap();
-                let mut ids = Vec::new();
-                encoder.encode(&t, &mut scratch, &mut ids).unwrap();
-                assert_eq!(ids, expect.get_ids(), "{:?}", as_string(&t));
+                for encoder in [&encoder, &heap] {
+                    let mut ids = Vec::new();
+                    encoder.encode(&t, &mut scratch, &mut ids).unwrap();
+                    assert_eq!(ids, expect.get_ids(), "{:?}", as_string(&t));
+                }
             }
+        }
+    }
+
+    /// The backtracking encoder against the heap on many trained vocabularies of a few
+    /// symbols (the hardest case: long runs and many tokens overlapping), and its choice of
+    /// tokens: exactly those that the heap encodes as themselves.
+    #[test]
+    fn backtracking_matches_the_heap() {
+        let chars = byte_level_chars();
+        let mut state = 33;
+        for round in 0..24 {
+            let alphabet: Vec<u32> = (0..2 + round % 4).map(|i| 0x61 + i).collect();
+            let short = |state: &mut u64| -> Vec<u32> {
+                (0..=lcg(state) % 60)
+                    .map(|_| alphabet[lcg(state) as usize % alphabet.len()])
+                    .collect()
+            };
+            let texts: Vec<Vec<u32>> = (0..200)
+                .map(|i| {
+                    if i % 2 == 0 {
+                        runs_text(&mut state, &alphabet)
+                    } else {
+                        short(&mut state)
+                    }
+                })
+                .collect();
+            let vocab_size = 0x80 + [20, 60, 200, 600][round as usize % 4];
+            let trained = train(texts.iter().map(Vec::as_slice), 0x80, vocab_size, 2, 10_000);
+            let vocab: HashMap<String, u32> = trained
+                .vocab
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (t.clone(), i as u32))
+                .collect();
+            let merges: Vec<(String, String)> = trained
+                .merges
+                .iter()
+                .map(|&(a, b)| {
+                    let t = |x: u32| trained.vocab[x as usize].clone();
+                    (t(a), t(b))
+                })
+                .collect();
+            let encoder = Encoder::new(&vocab, &merges, false).unwrap();
+            let back = encoder.back.as_ref().expect("trained merges backtrack");
+            let heap = heap_only(&encoder);
+            let mut scratch = Scratch::default();
+            for _ in 0..1500 {
+                let t = if lcg(&mut state).is_multiple_of(2) {
+                    runs_text(&mut state, &alphabet)
+                } else {
+                    short(&mut state)
+                };
+                let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+                encoder.encode(&t, &mut scratch, &mut ours).unwrap();
+                heap.encode(&t, &mut scratch, &mut theirs).unwrap();
+                assert_eq!(ours, theirs, "round {round}: {:?}", as_string(&t));
+            }
+            let mut byte_of = HashMap::new();
+            for (b, c) in chars.iter().enumerate() {
+                byte_of.insert(*c, b as u8);
+            }
+            let mut own = 0;
+            for (token, &id) in &vocab {
+                // Initial-alphabet characters outside the byte-level table spell no bytes.
+                let Some(bytes) = token
+                    .chars()
+                    .map(|c| byte_of.get(&c).copied())
+                    .collect::<Option<Vec<u8>>>()
+                else {
+                    continue;
+                };
+                scratch.bytes.clone_from(&bytes);
+                let mut ids = Vec::new();
+                heap.merge_bytes(&mut scratch, &mut ids).unwrap();
+                let index = encoder.ids.binary_search(&id).unwrap() as u32;
+                let in_trie = back.longest(&bytes, 0) == index
+                    && back.len[index as usize] as usize == bytes.len();
+                assert_eq!(in_trie, ids == [id], "round {round}: {token:?}");
+                own += usize::from(in_trie);
+            }
+            assert!(own > alphabet.len(), "round {round}");
         }
     }
 

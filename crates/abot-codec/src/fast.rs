@@ -605,7 +605,9 @@ impl FastTokenizer {
             let v = (r - min).clamp(0.0, 2_097_152.0);
             // False for NaN too, which is what non-finite input becomes.
             ok &= r.abs() <= EXACT && (v < 55_296.0 || (57_344.0..=1_114_111.0).contains(&v));
-            *cp = v as u32;
+            // v is in [0, 2^21] (or NaN, which casts to 0 either way), so the signed cast,
+            // one instruction, equals the unsigned one, which baseline x86-64 lacks.
+            *cp = v as i32 as u32;
         }
         ok
     }
