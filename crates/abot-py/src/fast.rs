@@ -42,18 +42,26 @@ fn path_arg(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<PathBuf> {
 /// `tokens` as plain rows of ids. Any iterable of iterables of ints is accepted (lists, tuples,
 /// integer arrays). Ints beyond 64 bits cannot be ids: strict decoding reports them here; the
 /// relaxed mode marks them with a value that is outside every vocabulary, so they are skipped.
-fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<Vec<Vec<i64>>> {
+/// The ids of every row, one after another, and where each row ends: one buffer for the
+/// batch, not one per row, because this part runs under the GIL.
+fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<(Vec<i64>, Vec<usize>)> {
     let not_rows = || type_error("tokens", "expected a list of lists of int token ids");
     if obj.is_instance_of::<PyString>() || obj.is_instance_of::<PyBytes>() {
         return Err(not_rows());
     }
-    let mut rows = Vec::with_capacity(obj.len().unwrap_or(0));
+    // Sized once for a list of lists (a buffer that doubles as it fills copies itself).
+    let total = obj.cast::<PyList>().map_or(0, |rows| {
+        rows.iter()
+            .map(|row| row.cast::<PyList>().map_or(0, PyListMethods::len))
+            .sum()
+    });
+    let mut ids = Vec::with_capacity(total);
+    let mut ends = Vec::with_capacity(obj.len().unwrap_or(0));
     for (i, row) in obj.try_iter().map_err(|_| not_rows())?.enumerate() {
         let row = row?;
         if row.is_instance_of::<PyString>() || row.is_instance_of::<PyBytes>() {
             return Err(not_rows());
         }
-        let mut ids = Vec::with_capacity(row.len().unwrap_or(0));
         // Lists (what encode returns) are read directly; any other iterable goes through
         // the iterator protocol.
         if let Ok(list) = row.cast::<PyList>() {
@@ -70,13 +78,14 @@ fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<Vec<Vec<i64>
                     ),
                 )
             })?;
-            for (j, item) in items.enumerate() {
-                ids.push(token_id(&item?, i, j, strict)?);
+            let start = ids.len();
+            for item in items {
+                ids.push(token_id(&item?, i, ids.len() - start, strict)?);
             }
         }
-        rows.push(ids);
+        ends.push(ids.len());
     }
-    Ok(rows)
+    Ok((ids, ends))
 }
 
 fn type_name(obj: &Bound<'_, PyAny>) -> String {
@@ -86,13 +95,21 @@ fn type_name(obj: &Bound<'_, PyAny>) -> String {
 }
 
 /// `tokens[i][j]` as an id.
+#[inline]
 fn token_id(item: &Bound<'_, PyAny>, i: usize, j: usize, strict: bool) -> PyResult<i64> {
     // An exact int (not bool, an int subclass: True as token id 1 is a bug, not an id).
     if item.is_exact_instance_of::<PyInt>() {
         if let Ok(v) = item.extract::<i64>() {
             return Ok(v);
         }
-    } else if item.is_instance_of::<PyBool>() {
+    }
+    other_token_id(item, i, j, strict)
+}
+
+/// `token_id` for anything but an exact int that fits `i64`.
+#[cold]
+fn other_token_id(item: &Bound<'_, PyAny>, i: usize, j: usize, strict: bool) -> PyResult<i64> {
+    if item.is_instance_of::<PyBool>() {
         return Err(type_error(
             "tokens",
             format!("tokens[{i}][{j}] must be an int token id, got bool"),
@@ -193,7 +210,12 @@ impl FastTokenizer {
     ) -> PyResult<Bound<'py, PyAny>> {
         let t = at_least_one("time_horizon", time_horizon)?;
         let d = at_least_one("action_dim", action_dim)?;
-        let rows = extract_tokens(tokens, strict)?;
+        let (ids, ends) = extract_tokens(tokens, strict)?;
+        let rows: Vec<&[i64]> = std::iter::once(0)
+            .chain(ends.iter().copied())
+            .zip(&ends)
+            .map(|(start, &end)| &ids[start..end])
+            .collect();
         let shape = [rows.len(), t, d];
         if strict {
             let out = py
