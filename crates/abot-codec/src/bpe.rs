@@ -1409,9 +1409,10 @@ mod tests {
         }
     }
 
-    /// The backtracking encoder against the heap on many trained vocabularies of a few
-    /// symbols (the hardest case: long runs and many tokens overlapping), and its choice of
-    /// tokens: exactly those that the heap encodes as themselves.
+    /// The backtracking encoder (with and without its pair memo) against the heap on many
+    /// trained vocabularies of a few symbols (the hardest case: long runs and many tokens
+    /// overlapping), and its choice of tokens: exactly those that the heap encodes as
+    /// themselves.
     #[test]
     fn backtracking_matches_the_heap() {
         let chars = byte_level_chars();
@@ -1451,6 +1452,11 @@ mod tests {
             let encoder = Encoder::new(&vocab, &merges, false).unwrap();
             let back = encoder.back.as_ref().expect("trained merges backtrack");
             let heap = heap_only(&encoder);
+            // And without the pair memo, as for vocabularies above `MEMO_TOKENS`.
+            let mut unremembered = encoder.clone();
+            if let Some(b) = unremembered.back.as_mut() {
+                b.memo = Arc::from([]);
+            }
             let mut scratch = Scratch::default();
             for _ in 0..1500 {
                 let t = if lcg(&mut state).is_multiple_of(2) {
@@ -1458,10 +1464,12 @@ mod tests {
                 } else {
                     short(&mut state)
                 };
-                let (mut ours, mut theirs) = (Vec::new(), Vec::new());
+                let (mut ours, mut plain, mut theirs) = (Vec::new(), Vec::new(), Vec::new());
                 encoder.encode(&t, &mut scratch, &mut ours).unwrap();
+                unremembered.encode(&t, &mut scratch, &mut plain).unwrap();
                 heap.encode(&t, &mut scratch, &mut theirs).unwrap();
                 assert_eq!(ours, theirs, "round {round}: {:?}", as_string(&t));
+                assert_eq!(plain, theirs, "round {round}, no memo: {:?}", as_string(&t));
             }
             let mut byte_of = HashMap::new();
             for (b, c) in chars.iter().enumerate() {
