@@ -102,7 +102,7 @@ class EmbeddedFeatures(FeatureProvider):
         state_token: bool = False,
         state_dim: int = 14,
         native_state: int = 0,
-        shift: int = 4,
+        shift: int = 0,
     ) -> None:
         super().__init__()
         self.dim, self.cameras, self.max_words, self.shift = dim, list(cameras), max_words, shift

@@ -41,7 +41,7 @@ class PolicyConfig:
     state_token: bool = False
     native_state: int = 0  # width of observation.native_state given as a token (0 off)
     image_size: int = 0  # (square) training images; others are resized at inference
-    shift: int = 4  # random-shift augmentation (pixels)
+    shift: int = 0  # random-shift augmentation in pixels; off: docs/results.md, "shift"
     dropout: float = 0.0
     fast_vocab: int = 0  # FAST tokenizer vocabulary (set by the trainer)
     fast_len: int = 0  # longest FAST sequence the token head decodes

@@ -60,7 +60,7 @@ class TrainConfig:
     action_queries: int = 0
     encoder3d: str = ""  # "package.module:function" -> (3D encoder, token width)
     fusion: str = "cross_attn"
-    shift: int = 4
+    shift: int = 0  # random-shift augmentation; 4 px lost to 0 on both seeds (docs/results.md)
     dropout: float = 0.0
     fast_scale: float = 10.0
     fast_vocab: int = 1024
