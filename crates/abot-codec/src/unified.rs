@@ -64,16 +64,20 @@ fn paired_rows(
     Ok(n)
 }
 
-/// The end-effector pose (position, unit quaternion) an arm's state row describes.
+/// The end-effector pose (position, unit quaternion) an arm's state row describes; with `RAW`
+/// a quaternion may come back unnormalised, as [`quat_in`] leaves it.
 #[allow(clippy::inline_always)] // as arm_delta: a call would pass its pose through the stack
 #[inline(always)]
-fn state_pose(arm: &ResolvedArm, row: &[f64], t: usize) -> Result<(Vec3, Quat)> {
+fn state_pose<const RAW: bool>(arm: &ResolvedArm, row: &[f64], t: usize) -> Result<(Vec3, Quat)> {
     match &arm.state {
         ResolvedState::Pose { position, rotation } => {
             let q = match rotation {
-                Ok((s, repr)) => repr
-                    .to_quat(at(row, *s))
-                    .map_err(|e| item("states", t, "rotation", e))?,
+                Ok((s, repr)) => if RAW {
+                    quat_in(*repr, at(row, *s))
+                } else {
+                    repr.to_quat(at(row, *s))
+                }
+                .map_err(|e| item("states", t, "rotation", e))?,
                 Err(fixed) => rotvec_to_quat(*fixed),
             };
             Ok((vec3(at(row, *position)), q))
@@ -98,7 +102,7 @@ pub fn unified_state(states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
     let mut out = vec![0.0; n * 14];
     for (t, row) in states.chunks_exact(spec.spec.state_dim).enumerate() {
         for arm in &spec.arms {
-            let (p, q) = state_pose(arm, row, t)?;
+            let (p, q) = state_pose::<false>(arm, row, t)?;
             let o = &mut out[t * 14 + arm.side.offset()..][..7];
             o[..3].copy_from_slice(&p);
             o[3..6].copy_from_slice(&quat_to_rotvec_unit(q));
@@ -125,9 +129,20 @@ pub fn mask(spec: &Resolved) -> [bool; 14] {
     m
 }
 
-/// Rows converted together: their relative rotations go to rotation vectors in one tight loop
-/// after the rest of each row is done.
+/// Rows converted together, one arm at a time: a scalar pass reads each row into columns
+/// ([`Columns`]), then one branch-free pass over the columns does the quaternion algebra and
+/// the rotation vectors, which the compiler vectorises across rows.
 const BLOCK: usize = 32;
+
+/// One arm's rows of a block as columns: row k steps by `dp = q⁻¹ v` and `dq = q⁻¹ r`, with
+/// `q` and `r` normalised in the column pass (see [`arm_step`]).
+struct Columns {
+    q: [[f64; BLOCK]; 4],
+    r: [[f64; BLOCK]; 4],
+    v: [[f64; BLOCK]; 3],
+    /// The raw gripper command.
+    g: [f64; BLOCK],
+}
 
 /// Native actions (`t·action_dim`) and states (`t·state_dim`) to unified actions (`t·14`).
 pub fn to_unified(
@@ -137,11 +152,7 @@ pub fn to_unified(
 ) -> Result<(Vec<f64>, [bool; 14])> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
     let n = paired_rows(("actions", actions, ad), states, sd)?;
-    // Each row ends in a chain of a square root, two divisions and a polynomial (the rotation
-    // vector). Inside the row loop that chain stalls the next row; run separately over a block
-    // the chains of consecutive rows overlap. Blocks go to the pool 8 at a time (256 rows, at
-    // ≈ 35 ns a row worth splitting already for a 1,000-step trajectory); the last block is
-    // padded and cut off after.
+    // Blocks go to the pool 8 at a time (256 rows); the last block is padded and cut off after.
     let blocks = n.div_ceil(BLOCK);
     let mut out = map_chunked(blocks, 14 * BLOCK, 8, |b, part| {
         let first = b * BLOCK;
@@ -154,16 +165,17 @@ pub fn to_unified(
         };
         for arm in &spec.arms {
             let o = arm.side.offset();
-            let mut rel = [[0.0; 4]; BLOCK];
-            for (k, (q, out)) in rel
-                .iter_mut()
-                .zip(part.chunks_exact_mut(14))
-                .take(rows)
-                .enumerate()
-            {
+            // Padding rows stay the identity, which the column pass handles like any other.
+            let mut c = Columns {
+                q: [[0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK], [1.0; BLOCK]],
+                r: [[0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK], [1.0; BLOCK]],
+                v: [[0.0; BLOCK]; 3],
+                g: [0.0; BLOCK],
+            };
+            for k in 0..rows {
                 let t = first + k;
                 let (a, s) = row(t);
-                let (dp, dq) = match arm_delta(arm, a, s, t) {
+                let (q, v, r) = match arm_step(arm, a, s, t) {
                     Ok(step) => step,
                     Err(e) => {
                         // The arms go one after the other: an earlier row may still fail for
@@ -171,21 +183,28 @@ pub fn to_unified(
                         for t in first..t {
                             let (a, s) = row(t);
                             for arm in &spec.arms {
-                                arm_delta(arm, a, s, t)?;
+                                arm_step(arm, a, s, t)?;
                             }
                         }
                         return Err(e);
                     }
                 };
-                out[o..o + 3].copy_from_slice(&dp);
-                *q = dq;
+                for i in 0..4 {
+                    (c.q[i][k], c.r[i][k]) = (q[i], r[i]);
+                }
+                for (column, x) in c.v.iter_mut().zip(v) {
+                    column[k] = x;
+                }
                 if let Some(g) = &arm.gripper {
-                    out[o + 6] = gripper_to_unit(a[g.action], g.open, g.closed);
+                    c.g[k] = a[g.action];
                 }
             }
-            for (out, q) in part.chunks_exact_mut(14).zip(&rel[..rows]) {
-                out[o + 3..o + 6].copy_from_slice(&quat_to_rotvec_unit(*q));
-            }
+            steps(
+                &c,
+                &mut part[..rows * 14],
+                o,
+                arm.gripper.as_ref().map(|g| (g.open, g.closed)),
+            );
         }
         Ok(())
     })
@@ -194,26 +213,73 @@ pub fn to_unified(
     Ok((out, mask(spec)))
 }
 
-/// The step one arm's action commands: the end-effector-frame translation and the rotation
-/// from the current orientation to the commanded one, as a unit quaternion.
-///
-/// Written as straight-line code with no closures: a call that is not inlined passes its
-/// vectors through the stack as scalar stores read back as vector loads, and those
-/// store-forwarding stalls cost more than this arithmetic.
-#[allow(clippy::inline_always)] // measured: see the doc comment
+/// The column pass of [`to_unified`], with AVX2 where the CPU has it. Only the vector width
+/// differs (no fused multiply-adds), so both paths give the same bits.
+fn steps(c: &Columns, out: &mut [f64], o: usize, gripper: Option<(f64, f64)>) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked on the line above.
+        #[allow(unsafe_code)]
+        unsafe {
+            steps_avx2(c, out, o, gripper);
+        }
+        return;
+    }
+    steps_portable(c, out, o, gripper);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn steps_avx2(c: &Columns, out: &mut [f64], o: usize, gripper: Option<(f64, f64)>) {
+    steps_portable(c, out, o, gripper);
+}
+
+#[allow(clippy::inline_always)] // compiled once per instruction set, inside each caller
 #[inline(always)]
-fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3, Quat)> {
-    let (p, q) = state_pose(arm, s, t)?;
-    let inv = quat_conj(q);
-    let (target_p, target_q) = match &arm.action {
+fn steps_portable(c: &Columns, out: &mut [f64], o: usize, gripper: Option<(f64, f64)>) {
+    let mut res = [[0.0; BLOCK]; 7];
+    for k in 0..BLOCK {
+        let unit = |x: &[[f64; BLOCK]; 4]| {
+            let q = [x[0][k], x[1][k], x[2][k], x[3][k]];
+            let inv = 1.0 / (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+            q.map(|v| v * inv)
+        };
+        let inv = quat_conj(unit(&c.q));
+        let dp = quat_rotate(inv, [c.v[0][k], c.v[1][k], c.v[2][k]]);
+        let dr = quat_to_rotvec_unit(quat_mul(inv, unit(&c.r)));
+        for i in 0..3 {
+            (res[i][k], res[i + 3][k]) = (dp[i], dr[i]);
+        }
+    }
+    if let Some((open, closed)) = gripper {
+        for (unit, &raw) in res[6].iter_mut().zip(&c.g) {
+            *unit = gripper_to_unit(raw, open, closed);
+        }
+    }
+    let width = if gripper.is_some() { 7 } else { 6 };
+    for (k, row) in out.chunks_exact_mut(14).enumerate() {
+        for (i, v) in row[o..o + width].iter_mut().enumerate() {
+            *v = res[i][k];
+        }
+    }
+}
+
+/// The step one arm's action commands, as `(q, v, r)` for [`Columns`]: the current
+/// orientation (not yet normalised), the translation it sees and the commanded orientation
+/// (likewise); a step already in the end-effector frame has `q` the identity.
+#[allow(clippy::inline_always)] // a call would pass its vectors through the stack
+#[inline(always)]
+fn arm_step(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Quat, Vec3, Quat)> {
+    let (p, q) = state_pose::<true>(arm, s, t)?;
+    Ok(match &arm.action {
         ResolvedAction::Absolute { position, rotation } => {
             let target_q = match rotation {
-                Some((sl, repr)) => repr
-                    .to_quat(at(a, *sl))
-                    .map_err(|e| item("actions", t, "rotation", e))?,
+                Some((sl, repr)) => {
+                    quat_in(*repr, at(a, *sl)).map_err(|e| item("actions", t, "rotation", e))?
+                }
                 None => q,
             };
-            (vec3(at(a, *position)), target_q)
+            (q, sub3(vec3(at(a, *position)), p), target_q)
         }
         ResolvedAction::Joints { indices } => {
             // Validation pairs joint actions with a joint state.
@@ -223,7 +289,8 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
                     message: "joint actions need a joint state".into(),
                 });
             };
-            fk(chain, at(a, *indices))?
+            let (target_p, target_q) = fk(chain, at(a, *indices))?;
+            (q, sub3(target_p, p), target_q)
         }
         ResolvedAction::Delta {
             frame,
@@ -242,14 +309,30 @@ fn arm_delta(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Vec3,
                 None => Ok([0.0, 0.0, 0.0, 1.0]),
             }
             .map_err(|e| item("actions", t, "rotation", e))?;
-            // A base-frame step R seen from the end effector is q⁻¹ R q.
-            return Ok(match frame {
-                Frame::Ee => (dp, dq),
-                Frame::Base => (quat_rotate(inv, dp), quat_mul(quat_mul(inv, dq), q)),
-            });
+            match frame {
+                Frame::Ee => ([0.0, 0.0, 0.0, 1.0], dp, dq),
+                // A base-frame step R seen from the end effector is q⁻¹ R q.
+                Frame::Base => (q, dp, quat_mul(dq, q)),
+            }
         }
-    };
-    Ok((quat_rotate(inv, sub3(target_p, p)), quat_mul(inv, target_q)))
+    })
+}
+
+/// A quaternion in `repr` as read, left for the column pass to normalise when its norm is
+/// safely representable; any other representation (or a quaternion that needs care) converted.
+#[allow(clippy::inline_always)] // as arm_step
+#[inline(always)]
+fn quat_in(repr: Repr, x: &[f64]) -> std::result::Result<Quat, abot_kinematics::Fault> {
+    if repr == Repr::QuatXyzw {
+        let q = [x[0], x[1], x[2], x[3]];
+        // Inputs are finite (checked up front); in this range the square of the norm and its
+        // inverse square root neither overflow nor underflow.
+        let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+        if (1e-290..=1e290).contains(&n2) {
+            return Ok(q);
+        }
+    }
+    repr.to_quat(x)
 }
 
 /// Unified actions (`t·14`) back to native actions (`t·action_dim`) given the states the
@@ -266,7 +349,7 @@ pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<
         for arm in &spec.arms {
             let u = &unified[t * 14 + arm.side.offset()..][..7];
             let (dp, dr) = (vec3(&u[..3]), vec3(&u[3..6]));
-            let (p, q) = state_pose(arm, s, t)?;
+            let (p, q) = state_pose::<false>(arm, s, t)?;
             match &arm.action {
                 ResolvedAction::Absolute { position, rotation } => {
                     a[position[0]..position[1]].copy_from_slice(&add3(p, quat_rotate(q, dp)));
@@ -325,4 +408,78 @@ fn write(repr: Repr, q: Quat, out: &mut [f64]) {
     let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
     let q = abot_kinematics::rotation::quat_canonical(q.map(|v| v / n));
     repr.write_quat(q, out);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use abot_kinematics::rotation::quat_normalize;
+
+    /// Quaternions the column pass must get right: random ones at several scales, the
+    /// identity, tiny angles (the series branch), half turns (w = 0, where the canonical sign
+    /// comes from x, y, z) and negative w.
+    fn columns(seed: u64) -> Columns {
+        let mut s = seed;
+        let mut rand = move || {
+            s = s
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut c = Columns {
+            q: [[0.0; BLOCK]; 4],
+            r: [[0.0; BLOCK]; 4],
+            v: [[0.0; BLOCK]; 3],
+            g: [0.0; BLOCK],
+        };
+        for k in 0..BLOCK {
+            let scale = [1.0, 1e-3, 7.0][k % 3];
+            for i in 0..4 {
+                c.q[i][k] = rand() * scale;
+                c.r[i][k] = match k % 8 {
+                    0 => [0.0, 0.0, 0.0, 1.0][i],
+                    1 => [1e-5, -2e-5, 3e-6, -1.0][i],
+                    2 => [0.0, -0.6, 0.8, 0.0][i],
+                    3 => [0.0, 0.0, -1.0, 0.0][i],
+                    _ => rand(),
+                };
+            }
+            if k % 8 == 1 {
+                // The same orientation as the state: a zero step.
+                for i in 0..4 {
+                    c.r[i][k] = c.q[i][k];
+                }
+            }
+            for i in 0..3 {
+                c.v[i][k] = rand();
+            }
+            c.g[k] = rand();
+        }
+        c
+    }
+
+    #[test]
+    fn column_pass_equals_the_row_formulas_bit_for_bit() {
+        for seed in 0..50 {
+            let c = columns(seed);
+            let (mut fast, mut portable) = (vec![0.0; 14 * BLOCK], vec![0.0; 14 * BLOCK]);
+            steps(&c, &mut fast, 7, Some((0.25, -0.5)));
+            steps_portable(&c, &mut portable, 7, Some((0.25, -0.5)));
+            for (k, (row, other)) in fast.chunks(14).zip(portable.chunks(14)).enumerate() {
+                let unit = |x: &[[f64; BLOCK]; 4]| {
+                    quat_normalize([x[0][k], x[1][k], x[2][k], x[3][k]]).unwrap()
+                };
+                let inv = quat_conj(unit(&c.q));
+                let dp = quat_rotate(inv, [c.v[0][k], c.v[1][k], c.v[2][k]]);
+                let dr = quat_to_rotvec_unit(quat_mul(inv, unit(&c.r)));
+                let mut want = [0.0; 14];
+                want[7..10].copy_from_slice(&dp);
+                want[10..13].copy_from_slice(&dr);
+                want[13] = gripper_to_unit(c.g[k], 0.25, -0.5);
+                let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(row), bits(&want), "seed {seed}, row {k}");
+                assert_eq!(bits(other), bits(&want), "seed {seed}, row {k}");
+            }
+        }
+    }
 }

@@ -234,10 +234,12 @@ pub fn quat_to_rotvec_unit(q: Quat) -> Vec3 {
     // gives 2v, which is exact to first order whatever `s` came out as.
     let s = dot3(v, v).sqrt();
     let angle = 2.0 * atan2_first_quadrant(s, q[3]);
-    // For a unit quaternion |v| = sin(θ/2); dividing by it directly avoids a sin() call.
+    // For a unit quaternion |v| = sin(θ/2); dividing by it directly avoids a sin() call. Both
+    // sides are computed and one selected: without a branch, a loop over rows vectorises.
+    let a2 = angle * angle;
+    let series = 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0;
     let scale = if angle <= SMALL_ANGLE {
-        let a2 = angle * angle;
-        2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0
+        series
     } else {
         angle / s
     };
