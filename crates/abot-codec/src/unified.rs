@@ -152,9 +152,11 @@ pub fn to_unified(
 ) -> Result<(Vec<f64>, [bool; 14])> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
     let n = paired_rows(("actions", actions, ad), states, sd)?;
-    // Blocks go to the pool 8 at a time (256 rows); the last block is padded and cut off after.
+    // Blocks go to the pool 32 at a time (1,024 rows), so it starts at 2,048 rows. At 1,000
+    // rows, 8 at a time gave 38-45 µs against 33 µs on one thread (2026-12-17): the hand-off
+    // costs about what a row pass of ≈ 31 ns saves. The last block is padded and cut off after.
     let blocks = n.div_ceil(BLOCK);
-    let mut out = map_chunked(blocks, 14 * BLOCK, 8, |b, part| {
+    let mut out = map_chunked(blocks, 14 * BLOCK, 32, |b, part| {
         let first = b * BLOCK;
         let rows = BLOCK.min(n - first);
         let row = |t: usize| {
