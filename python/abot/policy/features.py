@@ -46,8 +46,9 @@ class FeatureProvider(nn.Module, abc.ABC):
 
 
 def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:
-    """Shifts each image by up to ``pad`` pixels (edge padding, then a random crop): the
-    augmentation that makes behaviour cloning from small images work."""
+    """Shifts each image by up to ``pad`` pixels (edge padding, then a random crop), the usual
+    augmentation for behaviour cloning from small images. Off by default: with fixed cameras
+    it cost 7-10 points on the MetaWorld demo (docs/results.md)."""
     b, _, h, w = images.shape
     x = nn.functional.pad(images, (pad, pad, pad, pad), mode="replicate")
     dx = torch.randint(0, 2 * pad + 1, (b,), generator=generator, device="cpu")
