@@ -64,25 +64,33 @@ fn paired_rows(
     Ok(n)
 }
 
-/// The end-effector pose (position, unit quaternion) an arm's state row describes; with `RAW`
-/// a quaternion may come back unnormalised, as [`quat_in`] leaves it.
-#[allow(clippy::inline_always)] // as arm_delta: a call would pass its pose through the stack
+/// The end-effector pose an arm's state row describes: position, quaternion and the
+/// quaternion's squared norm. Without `RAW` the quaternion is a unit one and the norm 1; with
+/// it a quaternion may come back as [`quat_in`] leaves it.
+#[allow(clippy::inline_always)] // as arm_step: a call would pass its pose through the stack
 #[inline(always)]
-fn state_pose<const RAW: bool>(arm: &ResolvedArm, row: &[f64], t: usize) -> Result<(Vec3, Quat)> {
+fn state_pose<const RAW: bool>(
+    arm: &ResolvedArm,
+    row: &[f64],
+    t: usize,
+) -> Result<(Vec3, Quat, f64)> {
     match &arm.state {
         ResolvedState::Pose { position, rotation } => {
-            let q = match rotation {
+            let (q, n2) = match rotation {
                 Ok((s, repr)) => if RAW {
                     quat_in(*repr, at(row, *s))
                 } else {
-                    repr.to_quat(at(row, *s))
+                    repr.to_quat(at(row, *s)).map(|q| (q, 1.0))
                 }
                 .map_err(|e| item("states", t, "rotation", e))?,
-                Err(fixed) => rotvec_to_quat(*fixed),
+                Err(fixed) => (rotvec_to_quat(*fixed), 1.0),
             };
-            Ok((vec3(at(row, *position)), q))
+            Ok((vec3(at(row, *position)), q, n2))
         }
-        ResolvedState::Joints { indices, chain } => fk(chain, at(row, *indices)),
+        ResolvedState::Joints { indices, chain } => {
+            let (p, q) = fk(chain, at(row, *indices))?;
+            Ok((p, q, 1.0))
+        }
     }
 }
 
@@ -102,7 +110,7 @@ pub fn unified_state(states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
     let mut out = vec![0.0; n * 14];
     for (t, row) in states.chunks_exact(spec.spec.state_dim).enumerate() {
         for arm in &spec.arms {
-            let (p, q) = state_pose::<false>(arm, row, t)?;
+            let (p, q, _) = state_pose::<false>(arm, row, t)?;
             let o = &mut out[t * 14 + arm.side.offset()..][..7];
             o[..3].copy_from_slice(&p);
             o[3..6].copy_from_slice(&quat_to_rotvec_unit(q));
@@ -134,11 +142,15 @@ pub fn mask(spec: &Resolved) -> [bool; 14] {
 /// the rotation vectors, which the compiler vectorises across rows.
 const BLOCK: usize = 32;
 
-/// One arm's rows of a block as columns: row k steps by `dp = q⁻¹ v` and `dq = q⁻¹ r`, with
-/// `q` and `r` normalised in the column pass (see [`arm_step`]).
+/// One arm's rows of a block as columns: row k steps by `dp = q⁻¹ v` and `dq = q⁻¹ r` (times
+/// `q` on the right for base-frame deltas), with `q` and `r` divided by the square roots of
+/// `nq` and `nr` in the column pass (see [`arm_step`]). A quaternion that is already a unit
+/// one has norm 1 there, and dividing by 1 leaves it exactly as it was.
 struct Columns {
     q: [[f64; BLOCK]; 4],
+    nq: [f64; BLOCK],
     r: [[f64; BLOCK]; 4],
+    nr: [f64; BLOCK],
     v: [[f64; BLOCK]; 3],
     /// The raw gripper command.
     g: [f64; BLOCK],
@@ -170,14 +182,16 @@ pub fn to_unified(
             // Padding rows stay the identity, which the column pass handles like any other.
             let mut c = Columns {
                 q: [[0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK], [1.0; BLOCK]],
+                nq: [1.0; BLOCK],
                 r: [[0.0; BLOCK], [0.0; BLOCK], [0.0; BLOCK], [1.0; BLOCK]],
+                nr: [1.0; BLOCK],
                 v: [[0.0; BLOCK]; 3],
                 g: [0.0; BLOCK],
             };
             for k in 0..rows {
                 let t = first + k;
                 let (a, s) = row(t);
-                let (q, v, r) = match arm_step(arm, a, s, t) {
+                let ((q, nq), v, (r, nr)) = match arm_step(arm, a, s, t) {
                     Ok(step) => step,
                     Err(e) => {
                         // The arms go one after the other: an earlier row may still fail for
@@ -194,6 +208,7 @@ pub fn to_unified(
                 for i in 0..4 {
                     (c.q[i][k], c.r[i][k]) = (q[i], r[i]);
                 }
+                (c.nq[k], c.nr[k]) = (nq, nr);
                 for (column, x) in c.v.iter_mut().zip(v) {
                     column[k] = x;
                 }
@@ -201,12 +216,15 @@ pub fn to_unified(
                     c.g[k] = a[g.action];
                 }
             }
-            steps(
-                &c,
-                &mut part[..rows * 14],
-                o,
-                arm.gripper.as_ref().map(|g| (g.open, g.closed)),
+            let post = matches!(
+                arm.action,
+                ResolvedAction::Delta {
+                    frame: Frame::Base,
+                    ..
+                }
             );
+            let gripper = arm.gripper.as_ref().map(|g| (g.open, g.closed));
+            steps(&c, &mut part[..rows * 14], o, post, gripper);
         }
         Ok(())
     })
@@ -217,38 +235,40 @@ pub fn to_unified(
 
 /// The column pass of [`to_unified`], with AVX2 where the CPU has it. Only the vector width
 /// differs (no fused multiply-adds), so both paths give the same bits.
-fn steps(c: &Columns, out: &mut [f64], o: usize, gripper: Option<(f64, f64)>) {
+fn steps(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: Option<(f64, f64)>) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked on the line above.
         #[allow(unsafe_code)]
         unsafe {
-            steps_avx2(c, out, o, gripper);
+            steps_avx2(c, out, o, post, gripper);
         }
         return;
     }
-    steps_portable(c, out, o, gripper);
+    steps_portable(c, out, o, post, gripper);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn steps_avx2(c: &Columns, out: &mut [f64], o: usize, gripper: Option<(f64, f64)>) {
-    steps_portable(c, out, o, gripper);
+fn steps_avx2(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: Option<(f64, f64)>) {
+    steps_portable(c, out, o, post, gripper);
 }
 
 #[allow(clippy::inline_always)] // compiled once per instruction set, inside each caller
 #[inline(always)]
-fn steps_portable(c: &Columns, out: &mut [f64], o: usize, gripper: Option<(f64, f64)>) {
+fn steps_portable(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: Option<(f64, f64)>) {
     let mut res = [[0.0; BLOCK]; 7];
     for k in 0..BLOCK {
-        let unit = |x: &[[f64; BLOCK]; 4]| {
-            let q = [x[0][k], x[1][k], x[2][k], x[3][k]];
-            let inv = 1.0 / (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
-            q.map(|v| v * inv)
+        // As `quat_normalize` does it, so that raw quaternions come out with its bits.
+        let unit = |x: &[[f64; BLOCK]; 4], n2: f64| {
+            let inv = 1.0 / n2.sqrt();
+            [x[0][k], x[1][k], x[2][k], x[3][k]].map(|v| v * inv)
         };
-        let inv = quat_conj(unit(&c.q));
+        let q = unit(&c.q, c.nq[k]);
+        let inv = quat_conj(q);
         let dp = quat_rotate(inv, [c.v[0][k], c.v[1][k], c.v[2][k]]);
-        let dr = quat_to_rotvec_unit(quat_mul(inv, unit(&c.r)));
+        let rel = quat_mul(inv, unit(&c.r, c.nr[k]));
+        let dr = quat_to_rotvec_unit(if post { quat_mul(rel, q) } else { rel });
         for i in 0..3 {
             (res[i][k], res[i + 3][k]) = (dp[i], dr[i]);
         }
@@ -266,22 +286,26 @@ fn steps_portable(c: &Columns, out: &mut [f64], o: usize, gripper: Option<(f64, 
     }
 }
 
+/// A quaternion with its squared norm.
+type Normed = (Quat, f64);
+
 /// The step one arm's action commands, as `(q, v, r)` for [`Columns`]: the current
-/// orientation (not yet normalised), the translation it sees and the commanded orientation
-/// (likewise); a step already in the end-effector frame has `q` the identity.
+/// orientation, the translation it sees and the commanded orientation, each quaternion with
+/// its squared norm; a step already in the end-effector frame has `q` the identity.
 #[allow(clippy::inline_always)] // a call would pass its vectors through the stack
 #[inline(always)]
-fn arm_step(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Quat, Vec3, Quat)> {
-    let (p, q) = state_pose::<true>(arm, s, t)?;
+fn arm_step(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Normed, Vec3, Normed)> {
+    const UNIT: Normed = ([0.0, 0.0, 0.0, 1.0], 1.0);
+    let (p, q, nq) = state_pose::<true>(arm, s, t)?;
     Ok(match &arm.action {
         ResolvedAction::Absolute { position, rotation } => {
-            let target_q = match rotation {
+            let target = match rotation {
                 Some((sl, repr)) => {
                     quat_in(*repr, at(a, *sl)).map_err(|e| item("actions", t, "rotation", e))?
                 }
-                None => q,
+                None => (q, nq),
             };
-            (q, sub3(vec3(at(a, *position)), p), target_q)
+            ((q, nq), sub3(vec3(at(a, *position)), p), target)
         }
         ResolvedAction::Joints { indices } => {
             // Validation pairs joint actions with a joint state.
@@ -292,7 +316,7 @@ fn arm_step(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Quat, 
                 });
             };
             let (target_p, target_q) = fk(chain, at(a, *indices))?;
-            (q, sub3(target_p, p), target_q)
+            ((q, nq), sub3(target_p, p), (target_q, 1.0))
         }
         ResolvedAction::Delta {
             frame,
@@ -312,29 +336,33 @@ fn arm_step(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Quat, 
             }
             .map_err(|e| item("actions", t, "rotation", e))?;
             match frame {
-                Frame::Ee => ([0.0, 0.0, 0.0, 1.0], dp, dq),
-                // A base-frame step R seen from the end effector is q⁻¹ R q.
-                Frame::Base => (q, dp, quat_mul(dq, q)),
+                Frame::Ee => (UNIT, dp, (dq, 1.0)),
+                // A base-frame step R seen from the end effector is q⁻¹ R q (the column pass
+                // multiplies by q on the right).
+                Frame::Base => ((q, nq), dp, (dq, 1.0)),
             }
         }
     })
 }
 
-/// A quaternion in `repr` as read, left for the column pass to normalise when its norm is
-/// safely representable; any other representation (or a quaternion that needs care) converted.
+/// A quaternion in `repr` with its squared norm: as read (x, y, z, w) when that norm is safely
+/// representable, for the column pass to normalise; converted to a unit one with norm 1
+/// otherwise (other representations, and quaternions that need `quat_normalize`'s care).
 #[allow(clippy::inline_always)] // as arm_step
 #[inline(always)]
-fn quat_in(repr: Repr, x: &[f64]) -> std::result::Result<Quat, abot_kinematics::Fault> {
-    if repr == Repr::QuatXyzw {
-        let q = [x[0], x[1], x[2], x[3]];
-        // Inputs are finite (checked up front); in this range the square of the norm and its
-        // inverse square root neither overflow nor underflow.
-        let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
-        if (1e-290..=1e290).contains(&n2) {
-            return Ok(q);
-        }
+fn quat_in(repr: Repr, x: &[f64]) -> std::result::Result<Normed, abot_kinematics::Fault> {
+    let q = match repr {
+        Repr::QuatXyzw => [x[0], x[1], x[2], x[3]],
+        Repr::QuatWxyz => [x[1], x[2], x[3], x[0]],
+        _ => return Ok((repr.to_quat(x)?, 1.0)),
+    };
+    // Inputs are finite (checked up front); in this range the square of the norm and its
+    // inverse square root neither overflow nor underflow, as in `quat_normalize`.
+    let n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
+    if (1e-290..=1e290).contains(&n2) {
+        return Ok((q, n2));
     }
-    repr.to_quat(x)
+    Ok((repr.to_quat(x)?, 1.0))
 }
 
 /// Unified actions (`t·14`) back to native actions (`t·action_dim`) given the states the
@@ -351,7 +379,7 @@ pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<
         for arm in &spec.arms {
             let u = &unified[t * 14 + arm.side.offset()..][..7];
             let (dp, dr) = (vec3(&u[..3]), vec3(&u[3..6]));
-            let (p, q) = state_pose::<false>(arm, s, t)?;
+            let (p, q, _) = state_pose::<false>(arm, s, t)?;
             match &arm.action {
                 ResolvedAction::Absolute { position, rotation } => {
                     a[position[0]..position[1]].copy_from_slice(&add3(p, quat_rotate(q, dp)));
@@ -417,9 +445,9 @@ mod tests {
     use super::*;
     use abot_kinematics::rotation::quat_normalize;
 
-    /// Quaternions the column pass must get right: random ones at several scales, the
-    /// identity, tiny angles (the series branch), half turns (w = 0, where the canonical sign
-    /// comes from x, y, z) and negative w.
+    /// Quaternions the column pass must get right: raw ones at several scales, unit ones
+    /// passed with norm 1, the identity, tiny angles (the series branch), half turns (w = 0,
+    /// where the canonical sign comes from x, y, z) and negative w.
     fn columns(seed: u64) -> Columns {
         let mut s = seed;
         let mut rand = move || {
@@ -428,32 +456,37 @@ mod tests {
                 .wrapping_add(1_442_695_040_888_963_407);
             (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
         };
+        let n2 = |q: Quat| q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3];
         let mut c = Columns {
             q: [[0.0; BLOCK]; 4],
+            nq: [0.0; BLOCK],
             r: [[0.0; BLOCK]; 4],
+            nr: [0.0; BLOCK],
             v: [[0.0; BLOCK]; 3],
             g: [0.0; BLOCK],
         };
         for k in 0..BLOCK {
             let scale = [1.0, 1e-3, 7.0][k % 3];
+            let mut q = [0.0; 4].map(|_| rand() * scale);
+            let mut r = match k % 8 {
+                0 => [0.0, 0.0, 0.0, 1.0],
+                1 => q, // the same orientation as the state: a zero step
+                2 => [0.0, -0.6, 0.8, 0.0],
+                3 => [0.0, 0.0, -1.0, 0.0],
+                _ => [0.0; 4].map(|_| rand()),
+            };
+            let (mut nq, mut nr) = (n2(q), n2(r));
+            if k % 5 == 4 {
+                // Converted from another representation: unit already, passed with norm 1.
+                (q, nq) = (quat_normalize(q).unwrap(), 1.0);
+                (r, nr) = (quat_normalize(r).unwrap(), 1.0);
+            }
             for i in 0..4 {
-                c.q[i][k] = rand() * scale;
-                c.r[i][k] = match k % 8 {
-                    0 => [0.0, 0.0, 0.0, 1.0][i],
-                    1 => [1e-5, -2e-5, 3e-6, -1.0][i],
-                    2 => [0.0, -0.6, 0.8, 0.0][i],
-                    3 => [0.0, 0.0, -1.0, 0.0][i],
-                    _ => rand(),
-                };
+                (c.q[i][k], c.r[i][k]) = (q[i], r[i]);
             }
-            if k % 8 == 1 {
-                // The same orientation as the state: a zero step.
-                for i in 0..4 {
-                    c.r[i][k] = c.q[i][k];
-                }
-            }
-            for i in 0..3 {
-                c.v[i][k] = rand();
+            (c.nq[k], c.nr[k]) = (nq, nr);
+            for column in &mut c.v {
+                column[k] = rand();
             }
             c.g[k] = rand();
         }
@@ -462,25 +495,44 @@ mod tests {
 
     #[test]
     fn column_pass_equals_the_row_formulas_bit_for_bit() {
+        let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         for seed in 0..50 {
             let c = columns(seed);
-            let (mut fast, mut portable) = (vec![0.0; 14 * BLOCK], vec![0.0; 14 * BLOCK]);
-            steps(&c, &mut fast, 7, Some((0.25, -0.5)));
-            steps_portable(&c, &mut portable, 7, Some((0.25, -0.5)));
-            for (k, (row, other)) in fast.chunks(14).zip(portable.chunks(14)).enumerate() {
-                let unit = |x: &[[f64; BLOCK]; 4]| {
-                    quat_normalize([x[0][k], x[1][k], x[2][k], x[3][k]]).unwrap()
-                };
-                let inv = quat_conj(unit(&c.q));
-                let dp = quat_rotate(inv, [c.v[0][k], c.v[1][k], c.v[2][k]]);
-                let dr = quat_to_rotvec_unit(quat_mul(inv, unit(&c.r)));
-                let mut want = [0.0; 14];
-                want[7..10].copy_from_slice(&dp);
-                want[10..13].copy_from_slice(&dr);
-                want[13] = gripper_to_unit(c.g[k], 0.25, -0.5);
-                let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-                assert_eq!(bits(row), bits(&want), "seed {seed}, row {k}");
-                assert_eq!(bits(other), bits(&want), "seed {seed}, row {k}");
+            for post in [false, true] {
+                let (mut fast, mut portable) = (vec![0.0; 14 * BLOCK], vec![0.0; 14 * BLOCK]);
+                steps(&c, &mut fast, 7, post, Some((0.25, -0.5)));
+                steps_portable(&c, &mut portable, 7, post, Some((0.25, -0.5)));
+                for (k, (row, other)) in fast.chunks(14).zip(portable.chunks(14)).enumerate() {
+                    // What the row code did: `quat_normalize` on raw quaternions, unit ones
+                    // used as they are.
+                    let unit = |x: &[[f64; BLOCK]; 4], n: f64| {
+                        let q = [x[0][k], x[1][k], x[2][k], x[3][k]];
+                        if n.to_bits() == 1.0f64.to_bits() {
+                            q
+                        } else {
+                            quat_normalize(q).unwrap()
+                        }
+                    };
+                    let q = unit(&c.q, c.nq[k]);
+                    let inv = quat_conj(q);
+                    let dp = quat_rotate(inv, [c.v[0][k], c.v[1][k], c.v[2][k]]);
+                    let r = unit(&c.r, c.nr[k]);
+                    let dq = if post {
+                        quat_mul(quat_mul(inv, r), q)
+                    } else {
+                        quat_mul(inv, r)
+                    };
+                    let mut want = [0.0; 14];
+                    want[7..10].copy_from_slice(&dp);
+                    want[10..13].copy_from_slice(&quat_to_rotvec_unit(dq));
+                    want[13] = gripper_to_unit(c.g[k], 0.25, -0.5);
+                    assert_eq!(bits(row), bits(&want), "seed {seed}, row {k}, post {post}");
+                    assert_eq!(
+                        bits(other),
+                        bits(&want),
+                        "seed {seed}, row {k}, post {post}"
+                    );
+                }
             }
         }
     }
