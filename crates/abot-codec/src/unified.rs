@@ -142,10 +142,10 @@ pub fn mask(spec: &Resolved) -> [bool; 14] {
 /// the rotation vectors, which the compiler vectorises across rows.
 const BLOCK: usize = 32;
 
-/// One arm's rows of a block as columns: row k steps by `dp = q⁻¹ v` and `dq = q⁻¹ r` (times
-/// `q` on the right for base-frame deltas), with `q` and `r` divided by the square roots of
-/// `nq` and `nr` in the column pass (see [`arm_step`]). A quaternion that is already a unit
-/// one has norm 1 there, and dividing by 1 leaves it exactly as it was.
+/// One arm's rows of a block as columns: the state orientation `q`, a translation `v` and an
+/// orientation `r` (see [`arm_step`]), which the column pass turns into the step as [`Step`]
+/// says. It normalises `q` and `r` by multiplying them by `1/√nq` and `1/√nr`; a quaternion
+/// that is already a unit one has norm 1 there, and multiplying by 1 leaves it as it was.
 struct Columns {
     q: [[f64; BLOCK]; 4],
     nq: [f64; BLOCK],
@@ -164,9 +164,10 @@ pub fn to_unified(
 ) -> Result<(Vec<f64>, [bool; 14])> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
     let n = paired_rows(("actions", actions, ad), states, sd)?;
-    // Blocks go to the pool 32 at a time (1,024 rows), so it starts at 2,048 rows. At 1,000
-    // rows, 8 at a time gave 38-45 µs against 33 µs on one thread (2026-12-17): the hand-off
-    // costs about what a row pass of ≈ 31 ns saves. The last block is padded and cut off after.
+    // Blocks go to the pool 32 at a time (1,024 rows), so it starts at 64 blocks (2,017 rows
+    // and up). At 1,000 rows, 8 at a time gave 38-45 µs against 33 µs on one thread
+    // (2026-12-17): the hand-off costs about what a row pass of ≈ 31 ns saves. The last block
+    // is padded and cut off after.
     let blocks = n.div_ceil(BLOCK);
     let mut out = map_chunked(blocks, 14 * BLOCK, 32, |b, part| {
         let first = b * BLOCK;
@@ -216,15 +217,17 @@ pub fn to_unified(
                     c.g[k] = a[g.action];
                 }
             }
-            let post = matches!(
-                arm.action,
+            let step = match arm.action {
                 ResolvedAction::Delta {
-                    frame: Frame::Base,
-                    ..
-                }
-            );
+                    frame: Frame::Base, ..
+                } => Step::Base,
+                ResolvedAction::Delta {
+                    frame: Frame::Ee, ..
+                } => Step::Ee,
+                _ => Step::Relative,
+            };
             let gripper = arm.gripper.as_ref().map(|g| (g.open, g.closed));
-            steps(&c, &mut part[..rows * 14], o, post, gripper);
+            steps(&c, &mut part[..rows * 14], o, step, gripper);
         }
         Ok(())
     })
@@ -233,30 +236,59 @@ pub fn to_unified(
     Ok((out, mask(spec)))
 }
 
+/// How the column pass makes a row's step `(dp, dq)` of its columns, per arm: the old row
+/// code's arithmetic, operation for operation.
+#[derive(Clone, Copy, Debug)]
+enum Step {
+    /// `q⁻¹ v` and `q⁻¹ r`: commanded poses, given or from FK.
+    Relative,
+    /// `q⁻¹ v` and `(q⁻¹ r) q`: a delta in the base frame.
+    Base,
+    /// `v` and `r` as they are: a delta already in the end-effector frame.
+    Ee,
+}
+
 /// The column pass of [`to_unified`], with AVX2 where the CPU has it. Only the vector width
 /// differs (no fused multiply-adds), so both paths give the same bits.
-fn steps(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: Option<(f64, f64)>) {
+fn steps(c: &Columns, out: &mut [f64], o: usize, step: Step, gripper: Option<(f64, f64)>) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked on the line above.
         #[allow(unsafe_code)]
         unsafe {
-            steps_avx2(c, out, o, post, gripper);
+            steps_avx2(c, out, o, step, gripper);
         }
         return;
     }
-    steps_portable(c, out, o, post, gripper);
+    steps_portable(c, out, o, step, gripper);
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn steps_avx2(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: Option<(f64, f64)>) {
-    steps_portable(c, out, o, post, gripper);
+fn steps_avx2(c: &Columns, out: &mut [f64], o: usize, step: Step, gripper: Option<(f64, f64)>) {
+    steps_portable(c, out, o, step, gripper);
 }
 
 #[allow(clippy::inline_always)] // compiled once per instruction set, inside each caller
 #[inline(always)]
-fn steps_portable(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: Option<(f64, f64)>) {
+fn steps_portable(c: &Columns, out: &mut [f64], o: usize, step: Step, gripper: Option<(f64, f64)>) {
+    // One loop per kind of step: a `match` on `step` inside the loop kept it from vectorising
+    // (65 against 35 µs per 1,000 rows).
+    match step {
+        Step::Relative => column_pass::<{ Step::Relative as u8 }>(c, out, o, gripper),
+        Step::Base => column_pass::<{ Step::Base as u8 }>(c, out, o, gripper),
+        Step::Ee => column_pass::<{ Step::Ee as u8 }>(c, out, o, gripper),
+    }
+}
+
+#[allow(clippy::inline_always)] // as steps_portable
+#[inline(always)]
+fn column_pass<const STEP: u8>(
+    c: &Columns,
+    out: &mut [f64],
+    o: usize,
+    gripper: Option<(f64, f64)>,
+) {
     let mut res = [[0.0; BLOCK]; 7];
     for k in 0..BLOCK {
         // As `quat_normalize` does it, so that raw quaternions come out with its bits.
@@ -264,11 +296,17 @@ fn steps_portable(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: O
             let inv = 1.0 / n2.sqrt();
             [x[0][k], x[1][k], x[2][k], x[3][k]].map(|v| v * inv)
         };
-        let q = unit(&c.q, c.nq[k]);
+        let (q, r) = (unit(&c.q, c.nq[k]), unit(&c.r, c.nr[k]));
+        let v = [c.v[0][k], c.v[1][k], c.v[2][k]];
         let inv = quat_conj(q);
-        let dp = quat_rotate(inv, [c.v[0][k], c.v[1][k], c.v[2][k]]);
-        let rel = quat_mul(inv, unit(&c.r, c.nr[k]));
-        let dr = quat_to_rotvec_unit(if post { quat_mul(rel, q) } else { rel });
+        let (dp, dq) = if STEP == Step::Ee as u8 {
+            (v, r)
+        } else if STEP == Step::Base as u8 {
+            (quat_rotate(inv, v), quat_mul(quat_mul(inv, r), q))
+        } else {
+            (quat_rotate(inv, v), quat_mul(inv, r))
+        };
+        let dr = quat_to_rotvec_unit(dq);
         for i in 0..3 {
             (res[i][k], res[i + 3][k]) = (dp[i], dr[i]);
         }
@@ -289,9 +327,9 @@ fn steps_portable(c: &Columns, out: &mut [f64], o: usize, post: bool, gripper: O
 /// A quaternion with its squared norm.
 type Normed = (Quat, f64);
 
-/// The step one arm's action commands, as `(q, v, r)` for [`Columns`]: the current
-/// orientation, the translation it sees and the commanded orientation, each quaternion with
-/// its squared norm; a step already in the end-effector frame has `q` the identity.
+/// The step one arm's action commands, as `(q, v, r)` for [`Columns`], each quaternion with its
+/// squared norm: the current orientation, and the translation and orientation that [`Step`]
+/// turns into the step (for an end-effector-frame delta, the step itself; `q` is then unused).
 #[allow(clippy::inline_always)] // a call would pass its vectors through the stack
 #[inline(always)]
 fn arm_step(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Normed, Vec3, Normed)> {
@@ -337,8 +375,7 @@ fn arm_step(arm: &ResolvedArm, a: &[f64], s: &[f64], t: usize) -> Result<(Normed
             .map_err(|e| item("actions", t, "rotation", e))?;
             match frame {
                 Frame::Ee => (UNIT, dp, (dq, 1.0)),
-                // A base-frame step R seen from the end effector is q⁻¹ R q (the column pass
-                // multiplies by q on the right).
+                // A base-frame step R seen from the end effector is q⁻¹ R q (Step::Base).
                 Frame::Base => ((q, nq), dp, (dq, 1.0)),
             }
         }
@@ -486,7 +523,8 @@ mod tests {
             }
             (c.nq[k], c.nr[k]) = (nq, nr);
             for column in &mut c.v {
-                column[k] = rand();
+                // Signed zeros too: an end-effector delta must keep them.
+                column[k] = if k % 7 == 6 { -0.0 } else { rand() };
             }
             c.g[k] = rand();
         }
@@ -498,10 +536,10 @@ mod tests {
         let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
         for seed in 0..50 {
             let c = columns(seed);
-            for post in [false, true] {
+            for step in [Step::Relative, Step::Base, Step::Ee] {
                 let (mut fast, mut portable) = (vec![0.0; 14 * BLOCK], vec![0.0; 14 * BLOCK]);
-                steps(&c, &mut fast, 7, post, Some((0.25, -0.5)));
-                steps_portable(&c, &mut portable, 7, post, Some((0.25, -0.5)));
+                steps(&c, &mut fast, 7, step, Some((0.25, -0.5)));
+                steps_portable(&c, &mut portable, 7, step, Some((0.25, -0.5)));
                 for (k, (row, other)) in fast.chunks(14).zip(portable.chunks(14)).enumerate() {
                     // What the row code did: `quat_normalize` on raw quaternions, unit ones
                     // used as they are.
@@ -515,23 +553,20 @@ mod tests {
                     };
                     let q = unit(&c.q, c.nq[k]);
                     let inv = quat_conj(q);
-                    let dp = quat_rotate(inv, [c.v[0][k], c.v[1][k], c.v[2][k]]);
+                    let v = [c.v[0][k], c.v[1][k], c.v[2][k]];
                     let r = unit(&c.r, c.nr[k]);
-                    let dq = if post {
-                        quat_mul(quat_mul(inv, r), q)
-                    } else {
-                        quat_mul(inv, r)
+                    // The old `arm_delta`: end-effector deltas went straight through.
+                    let (dp, dq) = match step {
+                        Step::Relative => (quat_rotate(inv, v), quat_mul(inv, r)),
+                        Step::Base => (quat_rotate(inv, v), quat_mul(quat_mul(inv, r), q)),
+                        Step::Ee => (v, r),
                     };
                     let mut want = [0.0; 14];
                     want[7..10].copy_from_slice(&dp);
                     want[10..13].copy_from_slice(&quat_to_rotvec_unit(dq));
                     want[13] = gripper_to_unit(c.g[k], 0.25, -0.5);
-                    assert_eq!(bits(row), bits(&want), "seed {seed}, row {k}, post {post}");
-                    assert_eq!(
-                        bits(other),
-                        bits(&want),
-                        "seed {seed}, row {k}, post {post}"
-                    );
+                    assert_eq!(bits(row), bits(&want), "seed {seed}, row {k}, {step:?}");
+                    assert_eq!(bits(other), bits(&want), "seed {seed}, row {k}, {step:?}");
                 }
             }
         }
