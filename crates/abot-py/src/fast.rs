@@ -39,11 +39,11 @@ fn path_arg(arg: &str, obj: &Bound<'_, PyAny>) -> PyResult<PathBuf> {
         .map_err(|_| type_error(arg, "expected a path (str or os.PathLike)"))
 }
 
-/// `tokens` as plain rows of ids. Any iterable of iterables of ints is accepted (lists, tuples,
-/// integer arrays). Ints beyond 64 bits cannot be ids: strict decoding reports them here; the
-/// relaxed mode marks them with a value that is outside every vocabulary, so they are skipped.
-/// The ids of every row, one after another, and where each row ends: one buffer for the
-/// batch, not one per row, because this part runs under the GIL.
+/// `tokens` as the ids of every row, one after another, and where each row ends: one buffer
+/// for the batch, not one per row, because this part runs under the GIL. Any iterable of
+/// iterables of ints is accepted (lists, tuples, integer arrays). Ints beyond 64 bits cannot be
+/// ids: strict decoding reports them here; the relaxed mode marks them with a value that is
+/// outside every vocabulary, so they are skipped.
 fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<(Vec<i64>, Vec<usize>)> {
     let not_rows = || type_error("tokens", "expected a list of lists of int token ids");
     if obj.is_instance_of::<PyString>() || obj.is_instance_of::<PyBytes>() {
@@ -78,9 +78,8 @@ fn extract_tokens(obj: &Bound<'_, PyAny>, strict: bool) -> PyResult<(Vec<i64>, V
                     ),
                 )
             })?;
-            let start = ids.len();
-            for item in items {
-                ids.push(token_id(&item?, i, ids.len() - start, strict)?);
+            for (j, item) in items.enumerate() {
+                ids.push(token_id(&item?, i, j, strict)?);
             }
         }
         ends.push(ids.len());
