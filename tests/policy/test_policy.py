@@ -13,14 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from abot.policy.features import (
-    EmbeddedFeatures,
-    Fused3D,
-    ImageEncoder,
-    random_shift,
-    spatial_softmax,
-    vocabulary,
-)
+from abot.policy.features import EmbeddedFeatures, Fused3D, random_shift, vocabulary
 from abot.policy.train import TrainConfig, latest_checkpoint, lr_at, override, train
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -52,36 +45,6 @@ def test_embedded_features_tokens_and_masks():
     assert ids[2, :3].tolist() == [1, 1, 1]  # unknown words share one id
     assert not mask[1, 16 + 64 : 16 + 128].any() and mask[1, 16:80].all()
     assert mask[:, -1].all()
-
-
-def test_spatial_softmax_finds_the_peak_and_the_centre():
-    heat = torch.zeros(2, 3, 16, 12)
-    heat[0, 0, 5, 7] = 1e4  # a single peak: its grid coordinates exactly
-    heat[0, 1, 15, 0] = 1e4
-    heat[0, 2, 2, 3] = heat[0, 2, 2, 9] = 1e4  # two equal peaks: their midpoint
-    xs, ys = torch.linspace(-1, 1, 12), torch.linspace(-1, 1, 16)
-    p = spatial_softmax(heat, torch.tensor(1.0))
-    assert p.shape == (2, 6)
-    expected = [xs[7], xs[0], (xs[3] + xs[9]) / 2, ys[5], ys[15], ys[2]]
-    torch.testing.assert_close(p[0], torch.stack([torch.as_tensor(v) for v in expected]),
-                               atol=1e-6, rtol=0)  # fmt: skip
-    torch.testing.assert_close(p[1], torch.zeros(6), atol=1e-6, rtol=0)  # flat map: the centre
-
-
-def test_keypoints_add_one_token_per_camera_that_follows_the_image():
-    f = EmbeddedFeatures(["main", "wrist"], ["reach"], dim=32, keypoints=8).eval()
-    batch = _batch(cams=("main", "wrist"))
-    batch["camera_mask"][1, 1] = False
-    tokens, mask = f(batch)
-    assert tokens.shape == (3, 16 + 2 * 65, 32)
-    assert not mask[1, 16 + 65 :].any() and mask[1, 16 : 16 + 65].all()
-    enc = ImageEncoder(32, keypoints=4).eval()
-    img = torch.zeros(1, 3, 64, 64, dtype=torch.uint8)
-    img[..., 10:14, 40:44] = 255
-    moved = torch.roll(img, shifts=(20, -24), dims=(2, 3))
-    with torch.no_grad():
-        a, b = enc(img)[0, -1], enc(moved)[0, -1]
-    assert not torch.allclose(a, b)  # the keypoint token sees where the blob is
 
 
 def test_random_shift_is_a_bounded_translation():

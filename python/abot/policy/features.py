@@ -60,12 +60,9 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
 
 
 class ImageEncoder(nn.Module):
-    """(B, 3, H, W) uint8 → (B, 64, dim): four convolutions, three of stride 2, pooled to an
-    8×8 grid. With ``keypoints`` K > 0, one more token holds K spatial-softmax keypoints
-    (Levine et al. 2016) of the H/4 map: the grid cells are 8 px wide at 64×64, and reach,
-    push and pick-place need their target to a pixel or two."""
+    """(B, 3, H, W) uint8 → (B, 64, dim): four stride-2 convolutions, pooled to an 8×8 grid."""
 
-    def __init__(self, dim: int, channels: int = 32, keypoints: int = 0) -> None:
+    def __init__(self, dim: int, channels: int = 32) -> None:
         super().__init__()
         c = channels
         layers: list[nn.Module] = []
@@ -74,30 +71,10 @@ class ImageEncoder(nn.Module):
                        nn.GroupNorm(8, cout), nn.GELU()]  # fmt: skip
         self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(8), nn.Conv2d(4 * c, dim, 1))
         self.pos = nn.Parameter(torch.randn(64, dim) * 0.02)
-        self.keypoints = keypoints
-        if keypoints:
-            self.heat = nn.Conv2d(2 * c, keypoints, 1)
-            self.log_temperature = nn.Parameter(torch.zeros(()))
-            self.points = nn.Sequential(
-                nn.Linear(2 * keypoints, dim), nn.GELU(), nn.Linear(dim, dim)
-            )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = self.net[:6](images.float() / 255.0 - 0.5)  # (B, 2c, H/4, W/4)
-        tokens = self.net[6:](x).flatten(2).transpose(1, 2) + self.pos  # (B, 64, dim)
-        if not self.keypoints:
-            return tokens
-        return torch.cat([tokens, self.points(spatial_softmax(
-            self.heat(x), self.log_temperature.exp()))[:, None]], dim=1)  # fmt: skip
-
-
-def spatial_softmax(heat: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
-    """(B, K, h, w) maps → (B, 2K): each map's softmax-weighted mean (x, y), in [-1, 1]."""
-    b, k, h, w = heat.shape
-    p = torch.softmax(heat.flatten(2) / temperature, dim=-1).view(b, k, h, w)
-    xs = torch.linspace(-1.0, 1.0, w, device=heat.device, dtype=p.dtype)
-    ys = torch.linspace(-1.0, 1.0, h, device=heat.device, dtype=p.dtype)
-    return torch.cat([(p.sum(2) * xs).sum(-1), (p.sum(3) * ys).sum(-1)], dim=1)
+        x = self.net(images.float() / 255.0 - 0.5)  # (B, dim, 8, 8)
+        return x.flatten(2).transpose(1, 2) + self.pos
 
 
 class EmbeddedFeatures(FeatureProvider):
@@ -115,7 +92,6 @@ class EmbeddedFeatures(FeatureProvider):
             variant, e.g. MetaWorld's 39-D observation with the objects' poses. It is
             standardised with statistics kept in the weights (:meth:`set_native_stats`).
         shift: random-shift augmentation in pixels while training (0 off).
-        keypoints: spatial-softmax keypoints per camera, given as one more token (0 off).
     """
 
     def __init__(
@@ -128,13 +104,12 @@ class EmbeddedFeatures(FeatureProvider):
         state_dim: int = 14,
         native_state: int = 0,
         shift: int = 0,
-        keypoints: int = 0,
     ) -> None:
         super().__init__()
         self.dim, self.cameras, self.max_words, self.shift = dim, list(cameras), max_words, shift
         self.vocabulary = list(vocabulary)
         self._ids = {w: i + 2 for i, w in enumerate(self.vocabulary)}  # 0 pad, 1 unknown
-        self.images = nn.ModuleList(ImageEncoder(dim, keypoints=keypoints) for _ in self.cameras)
+        self.images = nn.ModuleList(ImageEncoder(dim) for _ in self.cameras)
         self.camera = nn.Parameter(torch.randn(max(len(self.cameras), 1), dim) * 0.02)
         self.embed = nn.Embedding(len(self.vocabulary) + 2, dim, padding_idx=0)
         self.word_pos = nn.Parameter(torch.randn(max_words, dim) * 0.02)
@@ -179,14 +154,13 @@ class EmbeddedFeatures(FeatureProvider):
             img = batch[IMAGE_PREFIX + name].to(device)
             if self.training and self.shift:
                 img = random_shift(img.float(), self.shift, self.generator)
-            image_tokens = enc(img) + self.camera[c]
-            tokens.append(image_tokens)
+            tokens.append(enc(img) + self.camera[c])
             real = (
                 torch.ones(len(img), dtype=torch.bool, device=device)
                 if cam_mask is None
                 else cam_mask[:, c].to(device).bool()
             )
-            masks.append(real[:, None].expand(-1, image_tokens.shape[1]))
+            masks.append(real[:, None].expand(-1, 64))
         if self.state is not None:
             tokens.append(self.state(batch[STATE].to(device).float())[:, None])
             masks.append(torch.ones(len(ids), 1, dtype=torch.bool, device=device))

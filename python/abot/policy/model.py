@@ -42,7 +42,6 @@ class PolicyConfig:
     native_state: int = 0  # width of observation.native_state given as a token (0 off)
     image_size: int = 0  # (square) training images; others are resized at inference
     shift: int = 0  # random-shift augmentation in pixels; off: docs/results.md, "shift"
-    keypoints: int = 0  # spatial-softmax keypoints per camera (embedded features; 0 off)
     dropout: float = 0.0
     fast_vocab: int = 0  # FAST tokenizer vocabulary (set by the trainer)
     fast_len: int = 0  # longest FAST sequence the token head decodes
@@ -83,7 +82,7 @@ def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
     if cfg.features == "embedded":
         base = EmbeddedFeatures(
             cfg.cameras, cfg.vocabulary, dim=dim, state_token=cfg.state_token,
-            native_state=cfg.native_state, shift=cfg.shift, keypoints=cfg.keypoints,
+            native_state=cfg.native_state, shift=cfg.shift,
         )  # fmt: skip
     else:
         from abot.policy.vlm import VLMFeatures

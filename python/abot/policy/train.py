@@ -61,7 +61,6 @@ class TrainConfig:
     encoder3d: str = ""  # "package.module:function" -> (3D encoder, token width)
     fusion: str = "cross_attn"
     shift: int = 0  # random-shift augmentation; 4 px lost to 0 on both seeds (docs/results.md)
-    keypoints: int = 0  # spatial-softmax keypoints per camera, one more token each
     dropout: float = 0.0
     fast_scale: float = 10.0
     fast_vocab: int = 1024
@@ -103,8 +102,7 @@ class TrainConfig:
             size=self.size, horizon=self.horizon, prediction=self.prediction,
             schedule=self.schedule, k_draws=self.k_draws, steps=self.steps, head=self.head,
             features=self.features, cameras=cameras, vocabulary=vocabulary,
-            state_token=self.state_token, shift=self.shift, keypoints=self.keypoints,
-            dropout=self.dropout,
+            state_token=self.state_token, shift=self.shift, dropout=self.dropout,
             vlm_layer=self.vlm_layer, action_queries=self.action_queries,
             encoder3d=self.encoder3d, fusion=self.fusion,
         )  # fmt: skip
