@@ -60,7 +60,8 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
 
 
 class ImageEncoder(nn.Module):
-    """(B, 3, H, W) uint8 → (B, 64, dim): four stride-2 convolutions, pooled to an 8×8 grid."""
+    """(B, 3, H, W) uint8 → (B, 64, dim): four convolutions, three of stride 2, pooled to an
+    8×8 grid."""
 
     def __init__(self, dim: int, channels: int = 32) -> None:
         super().__init__()
