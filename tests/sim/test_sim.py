@@ -317,3 +317,35 @@ def test_goal_marker_is_visible_at_64_pixels_and_changes_no_physics():
         obs, _ = env.step(a)
         ref_obs = np.asarray(ref.step(np.clip(a, -1, 1))[0])
         np.testing.assert_array_equal(obs, ref_obs)
+
+
+def test_first_frame_shows_the_goal_and_the_reach_expert_lands_its_tool_centre_point():
+    import warnings
+
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from abot.sim import metaworld_suite as mw
+
+    env = mw.MetaWorldEnv("reach-v3", 3)
+    env.reset()
+    model, data = env.physics
+    # The rendered goal (site_xpos) is this episode's, before any step.
+    np.testing.assert_array_equal(data.site_xpos[model.site("goal").id], env.env._target_pos)
+
+    def settle(act):
+        env = mw.MetaWorldEnv("reach-v3", 3)
+        obs, solved = env.reset(), False
+        for _ in range(150):
+            obs, ok = env.step(act(env, obs))
+            solved |= ok
+        return np.linalg.norm(env.env.tcp_center - env.env._target_pos), solved
+
+    raw = ENV_POLICY_MAP["reach-v3"]()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        d_raw, _ = settle(lambda env, obs: np.clip(raw.get_action(obs), -1, 1))
+    experts = {}
+    d_ours, solved = settle(lambda env, obs: experts.setdefault(id(env), env.expert())(obs))
+    # MetaWorld's policy brings the hand to the goal and leaves the tcp 4.5 cm off (threshold
+    # 5 cm); ours brings the tcp there.
+    assert 0.04 < d_raw < 0.05 and d_ours < 0.01 and solved, (d_raw, d_ours)

@@ -92,6 +92,12 @@ CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper"
 # policy could not see where reach, push or pick-place must go. It is drawn twice as large.
 # Sites have no physics and success is computed from positions: only the images change.
 GOAL_MARKER_RADIUS = 0.04
+# MetaWorld scores reach at the tool centre point (between the finger pads, 4.5 cm below the
+# hand), but its reach experts drive the hand (observation 0:3) to the goal: they settle 4.5 cm
+# from it against a 5 cm threshold, so a policy a few millimetres off their path never
+# succeeds. Recording aims the tool centre point at the goal instead (the success test is
+# unchanged).
+AIM_TCP = frozenset({"reach-v3", "reach-wall-v3"})
 
 
 def check_tasks(tasks: list[str]) -> list[str]:
@@ -130,7 +136,12 @@ class MetaWorldEnv:
         self.max_steps = MAX_STEPS
 
     def reset(self) -> np.ndarray:
+        import mujoco
+
         obs, _ = self.env.reset()
+        # reset moves the goal site in the model only; without this the first rendered frame
+        # shows the previous episode's goal.
+        mujoco.mj_kinematics(self.env.model, self.env.data)
         return np.asarray(obs, dtype=np.float64)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -142,8 +153,12 @@ class MetaWorldEnv:
         from metaworld.policies import ENV_POLICY_MAP
 
         policy = ENV_POLICY_MAP[self.task]()
+        env = self.env
 
         def act(obs: np.ndarray) -> np.ndarray:
+            if self.task in AIM_TCP:  # the goal as seen from the hand, so the tcp lands on it
+                obs = obs.copy()
+                obs[-3:] += obs[:3] - env.tcp_center
             with warnings.catch_warnings():
                 # Its gains are known to exceed the action range; the env clips, and so do we.
                 warnings.filterwarnings("ignore", "Constant\\(s\\) may be too high", UserWarning)
