@@ -324,3 +324,36 @@ def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, 
     r = json.loads((tmp_path / "eval" / "results.jsonl").read_text().splitlines()[0])
     assert summary["overall"]["episodes"] == 1 and r["steps"] > 0
     assert r["success"] or r["reason"].startswith("not solved")  # ran to the end, no fault
+
+
+def test_state_dropout_hides_proprioception_from_the_action_expert():
+    from abot.policy.model import AMLPolicy, PolicyConfig
+
+    batch = _batch(b=3)
+    big = {"observation.state": torch.randn(4000, 14, generator=torch.Generator().manual_seed(1))}
+    half = AMLPolicy(PolicyConfig(size="tiny", horizon=4, state_dropout=0.5))
+    with torch.no_grad():
+        half.null_state.fill_(7.0)
+    seen = half.train().expert_state(big, torch.device("cpu"), torch.Generator().manual_seed(2))
+    dropped = (seen == 7.0).all(1)
+    assert abs(dropped.float().mean().item() - 0.5) < 0.03
+    assert torch.equal(seen[~dropped], big["observation.state"][~dropped])
+    # Below 1 the state is always seen at inference; at 1 never, so samples ignore it.
+    assert torch.equal(half.eval().expert_state(big, torch.device("cpu"), None), big["observation.state"])
+    never = AMLPolicy(PolicyConfig(size="tiny", horizon=4, state_dropout=1.0)).eval()
+    plain = AMLPolicy(PolicyConfig(size="tiny", horizon=4)).eval()
+    torch.manual_seed(4)
+    with torch.no_grad():  # zero-initialised outputs would ignore every input
+        for p in [*never.parameters(), *plain.parameters()]:
+            p.normal_(0.0, 0.2)
+    other = dict(batch, **{"observation.state": batch["observation.state"] + 3.0})
+    a = never.sample(batch, generator=torch.Generator().manual_seed(3))
+    b = never.sample(other, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a, b)
+    assert plain.null_state is None
+    a = plain.sample(batch, generator=torch.Generator().manual_seed(3))
+    assert not torch.allclose(a, plain.sample(other, generator=torch.Generator().manual_seed(3)))
+    with pytest.raises(ValueError, match="state_dropout must be in"):
+        PolicyConfig(state_dropout=1.5)
+    with pytest.raises(ValueError, match="state_token"):
+        PolicyConfig(state_dropout=0.5, state_token=True)

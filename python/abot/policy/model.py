@@ -43,6 +43,11 @@ class PolicyConfig:
     image_size: int = 0  # (square) training images; others are resized at inference
     shift: int = 0  # random-shift augmentation in pixels; off: docs/results.md, "shift"
     dropout: float = 0.0
+    # Share of training samples whose proprioception the action expert does not see (a learned
+    # stand-in instead); 1 drops it at inference too. From a fixed start, the hand's position
+    # along an expert's path gives away where it is heading, and an image policy that learns
+    # that shortcut never looks for its goal (docs/results.md, "proprioception").
+    state_dropout: float = 0.0
     fast_vocab: int = 0  # FAST tokenizer vocabulary (set by the trainer)
     fast_len: int = 0  # longest FAST sequence the token head decodes
 
@@ -56,6 +61,11 @@ class PolicyConfig:
             )
         if self.head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        if not 0.0 <= self.state_dropout <= 1.0:
+            raise ValueError(f"state_dropout must be in [0, 1], got {self.state_dropout}")
+        if self.state_dropout and self.state_token:
+            raise ValueError("state_dropout hides the state from the action expert only; "
+                             "with state_token the features would still show it")  # fmt: skip
         if self.horizon < 1 or self.steps < 1:
             raise ValueError(f"horizon and steps must be >= 1, got {self.horizon}, {self.steps}")
         if not (self.features == "embedded" or self.features.startswith("vlm:")):
@@ -129,6 +139,19 @@ class AMLPolicy(nn.Module):
             if cfg.fast_vocab < 1 or cfg.fast_len < 1:
                 raise ValueError("head 'fast' needs fast_vocab and fast_len (set by the trainer)")
             self.fast = FastHead(self.features.dim, cfg.fast_vocab, cfg.fast_len, base.width // 2)
+        self.null_state = nn.Parameter(torch.zeros(dit.state_dim)) if cfg.state_dropout else None
+
+    def expert_state(
+        self, batch: dict[str, Any], device: torch.device, generator: torch.Generator | None
+    ) -> torch.Tensor:
+        """The state the action expert sees: the batch's, or the learned stand-in for a
+        ``state_dropout`` share of training samples (for all of them at 1)."""
+        state = batch[STATE].to(device).float()
+        p = self.cfg.state_dropout
+        if self.null_state is None or not (self.training or p >= 1.0):
+            return state
+        drop = torch.rand(len(state), generator=generator, device=device) < p
+        return torch.where(drop[:, None], self.null_state.to(state.dtype), state)
 
     def forward(
         self,
@@ -141,7 +164,7 @@ class AMLPolicy(nn.Module):
         cond, cond_mask = self.features(batch)
         out: dict[str, torch.Tensor] = {}
         if self.flow is not None:
-            state = batch[STATE].to(cond.device).float()
+            state = self.expert_state(batch, cond.device, generator)
             out["flow"] = self.flow.loss(
                 batch[ACTION].to(cond.device).float(), batch[MASK].to(cond.device),
                 state, cond, cond_mask, generator=generator,
@@ -164,7 +187,7 @@ class AMLPolicy(nn.Module):
         if self.flow is None:
             raise ValueError("this policy has no flow head (head='fast'); use sample_tokens")
         cond, cond_mask = self.features(batch)
-        state = batch[STATE].to(cond.device).float()
+        state = self.expert_state(batch, cond.device, None)
         b = len(state)
         noise = torch.randn((b, self.cfg.horizon, 14), generator=generator).to(cond.device)
         return self.flow.sample(

@@ -62,6 +62,7 @@ class TrainConfig:
     fusion: str = "cross_attn"
     shift: int = 0  # random-shift augmentation; 4 px lost to 0 on both seeds (docs/results.md)
     dropout: float = 0.0
+    state_dropout: float = 0.0  # share of samples trained without proprioception (1: never)
     fast_scale: float = 10.0
     fast_vocab: int = 1024
     # data
@@ -103,6 +104,7 @@ class TrainConfig:
             schedule=self.schedule, k_draws=self.k_draws, steps=self.steps, head=self.head,
             features=self.features, cameras=cameras, vocabulary=vocabulary,
             state_token=self.state_token, shift=self.shift, dropout=self.dropout,
+            state_dropout=self.state_dropout,
             vlm_layer=self.vlm_layer, action_queries=self.action_queries,
             encoder3d=self.encoder3d, fusion=self.fusion,
         )  # fmt: skip
