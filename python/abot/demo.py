@@ -122,7 +122,8 @@ def run(
     t = time.perf_counter()
     cfg = replace(RECIPES["demo"], data=str(uni), out=str(out / "train"), seed=seed)
     if state:
-        cfg = replace(cfg, cameras=(), native_state=True)
+        # The goal is in the native state: no shortcut to break, and runs before had none.
+        cfg = replace(cfg, cameras=(), native_state=True, state_dropout=0.0)
     cfg = override(cfg, overrides or [])
     ckpt = train(cfg)
     times["train"] = time.perf_counter() - t

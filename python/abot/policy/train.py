@@ -117,9 +117,11 @@ RECIPES: dict[str, TrainConfig] = {
         lr=5e-5, min_lr=5e-6, warmup=50, dropout=0.1, action_noise=0.02, max_steps=5_000, ema=0.999
     ),  # fmt: skip
     # make demo: the small policy from two cameras, proprioception and the instruction; two
-    # noise draws per sample (not 4) to fit about 20 minutes on 2 CPU cores.
+    # noise draws per sample (not 4) to fit about 20 minutes on 2 CPU cores; half the samples
+    # without proprioception, so that the policy looks for its goal (docs/results.md).
     "demo": TrainConfig(
         size="small",
+        state_dropout=0.5,
         k_draws=2,
         log_every=50,
         batch_size=64,
