@@ -339,7 +339,9 @@ def test_state_dropout_hides_proprioception_from_the_action_expert():
     assert abs(dropped.float().mean().item() - 0.5) < 0.03
     assert torch.equal(seen[~dropped], big["observation.state"][~dropped])
     # Below 1 the state is always seen at inference; at 1 never, so samples ignore it.
-    assert torch.equal(half.eval().expert_state(big, torch.device("cpu"), None), big["observation.state"])
+    assert torch.equal(
+        half.eval().expert_state(big, torch.device("cpu"), None), big["observation.state"]
+    )
     never = AMLPolicy(PolicyConfig(size="tiny", horizon=4, state_dropout=1.0)).eval()
     plain = AMLPolicy(PolicyConfig(size="tiny", horizon=4)).eval()
     torch.manual_seed(4)
