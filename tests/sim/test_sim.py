@@ -332,20 +332,21 @@ def test_first_frame_shows_the_goal_and_the_reach_expert_lands_its_tool_centre_p
     # The rendered goal (site_xpos) is this episode's, before any step.
     np.testing.assert_array_equal(data.site_xpos[model.site("goal").id], env.env._target_pos)
 
-    def settle(act):
-        env = mw.MetaWorldEnv("reach-v3", 3)
-        obs, solved = env.reset(), False
+    def settle(task, make_act):
+        env = mw.MetaWorldEnv(task, 3)
+        obs, solved, act = env.reset(), False, make_act(env)
         for _ in range(150):
-            obs, ok = env.step(act(env, obs))
+            obs, ok = env.step(act(obs))
             solved |= ok
         return np.linalg.norm(env.env.tcp_center - env.env._target_pos), solved
 
     raw = ENV_POLICY_MAP["reach-v3"]()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        d_raw, _ = settle(lambda env, obs: np.clip(raw.get_action(obs), -1, 1))
-    experts = {}
-    d_ours, solved = settle(lambda env, obs: experts.setdefault(id(env), env.expert())(obs))
+        d_raw, _ = settle("reach-v3", lambda env: lambda obs: np.clip(raw.get_action(obs), -1, 1))
+    d_ours, solved = settle("reach-v3", mw.MetaWorldEnv.expert)
     # MetaWorld's policy brings the hand to the goal and leaves the tcp 4.5 cm off (threshold
     # 5 cm); ours brings the tcp there.
     assert 0.04 < d_raw < 0.05 and d_ours < 0.01 and solved, (d_raw, d_ours)
+    d_wall, solved = settle("reach-wall-v3", mw.MetaWorldEnv.expert)  # scored at the tcp too
+    assert d_wall < 0.01 and solved, d_wall

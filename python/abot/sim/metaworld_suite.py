@@ -153,12 +153,12 @@ class MetaWorldEnv:
         from metaworld.policies import ENV_POLICY_MAP
 
         policy = ENV_POLICY_MAP[self.task]()
-        env = self.env
+        aim_tcp = self.task in AIM_TCP
 
         def act(obs: np.ndarray) -> np.ndarray:
-            if self.task in AIM_TCP:  # the goal as seen from the hand, so the tcp lands on it
+            if aim_tcp:  # the goal as seen from the hand, so the tcp lands on it
                 obs = obs.copy()
-                obs[-3:] += obs[:3] - env.tcp_center
+                obs[-3:] += obs[:3] - self.env.tcp_center
             with warnings.catch_warnings():
                 # Its gains are known to exceed the action range; the env clips, and so do we.
                 warnings.filterwarnings("ignore", "Constant\\(s\\) may be too high", UserWarning)
