@@ -67,6 +67,7 @@ def _sim_record(args: argparse.Namespace) -> int:
         size=args.size,
         seed=args.seed,
         keep_failures=args.keep_failures,
+        noise=args.noise,
         workers=args.workers,
     )
     return 0
@@ -176,6 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--tasks", nargs="*", help="MetaWorld tasks (default: MT10)")
+    demo.add_argument("--noise", type=float, default=None,
+                      help="recording noise on the executed actions (default: abot.demo.NOISE)")  # fmt: skip
     demo.add_argument(
         "--state",
         action="store_true",
@@ -256,6 +259,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--out", required=True)
     rec.add_argument("--keep-failures", action="store_true", help="also write failed episodes")
+    rec.add_argument("--noise", type=float, default=0.0,
+                     help="std of the noise added to the executed (not the recorded) actions")  # fmt: skip
     rec.add_argument("--workers", type=int, default=None)
     ev = simsub.add_parser("eval", help="closed-loop success rates of a policy")
     ev.add_argument("--policy", required=True, help="expert, replay:DATASET or a checkpoint")
@@ -284,7 +289,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             tasks = tuple(args.tasks or TRAIN_TASKS)
             out = args.out or ("runs/demo-state" if args.state else "runs/demo")
             return run(out, args.episodes, args.eval_episodes, args.seed, args.workers,
-                       args.set, tasks, state=args.state)  # fmt: skip
+                       args.set, tasks, state=args.state, noise=args.noise)  # fmt: skip
         if args.command == "fk-demo":
             from abot.fk_demo import run as fk_run
 

@@ -350,3 +350,46 @@ def test_first_frame_shows_the_goal_and_the_reach_expert_lands_its_tool_centre_p
     assert 0.04 < d_raw < 0.05 and d_ours < 0.01 and solved, (d_raw, d_ours)
     d_wall, solved = settle("reach-wall-v3", mw.MetaWorldEnv.expert)  # scored at the tcp too
     assert d_wall < 0.01 and solved, d_wall
+
+
+def test_recorded_states_are_the_observations_and_noise_perturbs_only_what_is_executed(tmp_path):
+    from abot.sim.metaworld_suite import MetaWorldEnv
+    from abot.sim.record import rollout
+
+    task, seed = "door-open-v3", episode_seed(3, RECORD, "door-open-v3", 0)
+
+    def replay(actions):
+        env = MetaWorldEnv(task, seed)
+        states = [env.reset()]
+        for a in actions[:-1]:
+            states.append(env.step(a)[0])
+        return np.array(states)
+
+    # MetaWorld's door experts shift the door's position in the array they are given; the
+    # recorded states must still be what the env observed, step by step.
+    clean = rollout("metaworld", task, 0, seed, [], 48)
+    assert clean.solved
+    np.testing.assert_array_equal(replay(clean.actions), clean.states)
+
+    record("metaworld", [task], 1, tmp_path / "n", cameras=[], seed=3, noise=0.3, workers=1,
+           progress=False)  # fmt: skip
+    table = read_columns(tmp_path / "n", ["action", "observation.state"])
+    actions, states = fixed_list(table, "action"), fixed_list(table, "observation.state")
+    meta = json.loads((tmp_path / "n" / META_SIM).read_text())
+    assert meta["noise"] == 0.3 and meta["episodes"][0]["seed"] == seed
+    # The labels are the expert's actions at the states it was in ...
+    expert = MetaWorldEnv(task, seed).expert()
+    np.testing.assert_array_equal(np.array([expert(s) for s in states]), actions)
+    # ... but what ran was perturbed: the path left the clean one, and replaying the labels
+    # does not reproduce it.
+    n = min(len(states), len(clean.states))
+    assert not np.allclose(states[:n], clean.states[:n])
+    assert np.abs(replay(actions) - states)[:, :3].max() > 1e-3
+    again = rollout("metaworld", task, 0, seed, [], 48, noise=0.3)
+    np.testing.assert_array_equal(again.states, states)  # deterministic per seed
+
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="noise must be a finite std >= 0"):
+            record("metaworld", [task], 1, tmp_path / "bad", noise=bad, progress=False)
+    with pytest.raises(ValueError, match="noise: the aloha experts"):
+        record("aloha", None, 1, tmp_path / "bad", noise=0.1, progress=False)

@@ -156,8 +156,10 @@ class MetaWorldEnv:
         aim_tcp = self.task in AIM_TCP
 
         def act(obs: np.ndarray) -> np.ndarray:
+            # Some experts edit their argument in place (door-open and door-close shift the
+            # door's position), which would corrupt the observation the caller records.
+            obs = obs.copy()
             if aim_tcp:  # the goal as seen from the hand, so the tcp lands on it
-                obs = obs.copy()
                 obs[-3:] += obs[:3] - self.env.tcp_center
             with warnings.catch_warnings():
                 # Its gains are known to exceed the action range; the env clips, and so do we.

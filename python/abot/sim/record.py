@@ -47,16 +47,29 @@ class Episode:
 
 
 def rollout(
-    suite_name: str, task: str, index: int, seed: int, cameras: Sequence[str], size: int
+    suite_name: str,
+    task: str,
+    index: int,
+    seed: int,
+    cameras: Sequence[str],
+    size: int,
+    noise: float = 0.0,
 ) -> Episode:
     """Runs the suite's expert on one seeded episode until success (+ a few steps) or the step
-    limit, rendering ``cameras`` at every step."""
+    limit, rendering ``cameras`` at every step.
+
+    With ``noise`` > 0 the env executes the expert's action plus Gaussian noise of that std on
+    the suite's ``noise_dims`` (drawn from the episode seed), while the episode records the
+    expert's own action: the data then shows states off the expert's path labelled with how the
+    expert gets back (DART, Laskey et al. 2017)."""
     from abot.sim.render import Renderer
 
     suite = get_suite(suite_name)
     env = suite.make(task, seed)
     state = env.reset()
     expert = env.expert()
+    dims = list(suite.noise_dims)
+    rng = np.random.default_rng([seed, 1])  # not the env's own stream, seeded with seed alone
     renderer = Renderer(suite.physics(env)[0], size) if cameras else None
     states, actions, success, frames = [], [], [], {c: [] for c in cameras}
     done_at = None
@@ -66,8 +79,12 @@ def rollout(
             for c in cameras:
                 frames[c].append(renderer.render(data, c))
         action = np.asarray(expert(state), dtype=np.float64)
+        executed = action
+        if noise:
+            executed = action.copy()
+            executed[dims] += rng.normal(0.0, noise, len(dims))
         try:
-            next_state, ok = env.step(action)
+            next_state, ok = env.step(executed)
         except Exception:  # a diverging simulation ends the episode as a failure
             break
         states.append(state)
@@ -106,10 +123,12 @@ def record(
     size: int = 128,
     seed: int = 0,
     keep_failures: bool = False,
+    noise: float = 0.0,
     workers: int | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Records ``episodes`` expert episodes of each task into a new dataset at ``out``.
+    """Records ``episodes`` expert episodes of each task into a new dataset at ``out``;
+    ``noise`` perturbs the executed actions, not the recorded ones (see :func:`rollout`).
 
     Returns the summary stored in ``meta/abot_sim.json``.
 
@@ -128,12 +147,17 @@ def record(
         raise ValueError(f"unknown {suite.name} cameras {bad}; cameras: {', '.join(suite.cameras)}")
     if episodes < 1 or size < 8:
         raise ValueError(f"need episodes >= 1 and size >= 8, got {episodes} and {size}")
+    if not (np.isfinite(noise) and noise >= 0):
+        raise ValueError(f"noise must be a finite std >= 0, got {noise}")
+    if noise and not suite.noise_dims:
+        raise ValueError(f"noise: the {suite.name} experts do not relabel perturbed states; "
+                         "record it with noise 0")  # fmt: skip
     out = Path(out)
     if out.exists():
         raise ValueError(f"{out} already exists; choose another --out or remove it")
     check_rendering()
     jobs = [
-        (suite.name, t, i, episode_seed(seed, RECORD, t, i), cameras, size)
+        (suite.name, t, i, episode_seed(seed, RECORD, t, i), cameras, size, noise)
         for t in tasks
         for i in range(episodes)
     ]
@@ -152,6 +176,7 @@ def record(
         "seed": seed,
         "size": size,
         "cameras": cameras,
+        "noise": noise,
         "episodes": [
             {
                 "task": e.task,

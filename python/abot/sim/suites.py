@@ -36,6 +36,9 @@ class Suite:
     action_dim: int
     make: Callable[[str, int], Any]
     physics: Callable[[Any], tuple[Any, Any]]  # env -> (mujoco model, data)
+    # Action dims that recording noise perturbs (``record(noise=...)``): relative motions a
+    # state-feedback expert corrects; none where the expert does not relabel perturbed states.
+    noise_dims: tuple[int, ...] = ()
 
 
 def _metaworld() -> Suite:
@@ -52,6 +55,7 @@ def _metaworld() -> Suite:
         action_dim=4,
         make=mw.MetaWorldEnv,
         physics=lambda env: env.physics,
+        noise_dims=(0, 1, 2),
     )
 
 
