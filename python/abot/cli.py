@@ -177,8 +177,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--tasks", nargs="*", help="MetaWorld tasks (default: MT10)")
-    demo.add_argument("--noise", type=float, default=None,
-                      help="recording noise on the executed actions (default: abot.demo.NOISE)")  # fmt: skip
+    demo.add_argument(
+        "--noise", type=float, default=None, help="recording noise (default: abot.demo.NOISE)"
+    )
     demo.add_argument(
         "--state",
         action="store_true",
@@ -259,8 +260,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--out", required=True)
     rec.add_argument("--keep-failures", action="store_true", help="also write failed episodes")
-    rec.add_argument("--noise", type=float, default=0.0,
-                     help="std of the noise added to the executed (not the recorded) actions")  # fmt: skip
+    rec.add_argument(
+        "--noise", type=float, default=0.0, help="std of noise on the executed actions (DART)"
+    )
     rec.add_argument("--workers", type=int, default=None)
     ev = simsub.add_parser("eval", help="closed-loop success rates of a policy")
     ev.add_argument("--policy", required=True, help="expert, replay:DATASET or a checkpoint")
