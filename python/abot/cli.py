@@ -178,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--tasks", nargs="*", help="MetaWorld tasks (default: MT10)")
     demo.add_argument(
-        "--noise", type=float, default=None, help="recording noise (default: abot.demo.NOISE)"
+        "--noise", type=float, default=0.0, help="recording noise (abot sim record --noise)"
     )
     demo.add_argument(
         "--state",

@@ -30,8 +30,6 @@ from abot.sim.metaworld_suite import TRAIN_TASKS
 
 # Two views: goals hang in the air, and one oblique 64×64 view cannot tell their depth.
 CAMERAS = {"corner": "main", "topview": "top"}
-# Std of the noise on the experts' executed moves while recording (1 = 1 cm per step).
-NOISE = 0.0
 
 
 def _stage(name: str) -> None:
@@ -78,7 +76,7 @@ def run(
     overrides: list[str] | None = None,
     tasks: tuple[str, ...] = tuple(TRAIN_TASKS),
     state: bool = False,
-    noise: float | None = None,
+    noise: float = 0.0,
 ) -> int:
     from abot.data.convert import convert
     from abot.data.loader import UniActDataset
@@ -100,7 +98,7 @@ def run(
     t = time.perf_counter()
     if not (raw / META_SIM).is_file():
         record("metaworld", list(tasks), episodes, raw, cameras=list(cameras), size=64,
-               seed=seed, noise=NOISE if noise is None else noise, workers=workers)  # fmt: skip
+               seed=seed, noise=noise, workers=workers)  # fmt: skip
     else:
         print(f"{raw} is complete; kept")
     times["record"] = time.perf_counter() - t
