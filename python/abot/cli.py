@@ -181,6 +181,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--noise", type=float, default=0.0, help="recording noise (abot sim record --noise)"
     )
     demo.add_argument(
+        "--cameras",
+        nargs="+",
+        metavar="SIM[=NAME]",
+        help="MetaWorld cameras to record and train on, with their dataset names "
+        "(default: corner=main behindGripper=wrist)",
+    )
+    demo.add_argument(
         "--state",
         action="store_true",
         help="privileged state (MetaWorld's 39-D observation) instead of camera images",
@@ -285,13 +292,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "demo":
-            from abot.demo import run
+            from abot.demo import parse_cameras, run
             from abot.sim.metaworld_suite import TRAIN_TASKS
 
             tasks = tuple(args.tasks or TRAIN_TASKS)
             out = args.out or ("runs/demo-state" if args.state else "runs/demo")
+            cameras = parse_cameras(args.cameras) if args.cameras is not None else None
             return run(out, args.episodes, args.eval_episodes, args.seed, args.workers,
-                       args.set, tasks, state=args.state, noise=args.noise)  # fmt: skip
+                       args.set, tasks, state=args.state, noise=args.noise,
+                       cameras=cameras)  # fmt: skip
         if args.command == "fk-demo":
             from abot.fk_demo import run as fk_run
 

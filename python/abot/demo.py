@@ -1,6 +1,7 @@
 """``abot demo`` (``make demo``): the whole job on one machine, downloading nothing.
 
-1. record MetaWorld's MT10 with the scripted experts (two 64×64 cameras),
+1. record MetaWorld's MT10 with the scripted experts (two 64×64 cameras: an oblique view of
+   the scene and one that moves with the hand; ``--cameras`` picks others),
 2. convert it to a UniACT dataset (cleaning, exact statistics),
 3. draw the sampling diagnostics,
 4. train the "small" AML policy as a VLA — camera images + proprioception (the hand's pose
@@ -22,14 +23,18 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from abot.sim.metaworld_suite import TRAIN_TASKS
 
-# Two views: goals hang in the air, and one oblique 64×64 view cannot tell their depth.
-CAMERAS = {"corner": "main", "topview": "top"}
+# An oblique view of the whole scene, and one that rides with the hand (`behindGripper`
+# tracks the hand's position at a fixed orientation): in it the puck and the goal appear where
+# they are relative to the gripper, which is what reach, push and pick-place must find. The top
+# view it replaced hid the puck under the arm (docs/results.md: 71 against 61/100).
+CAMERAS = {"corner": "main", "behindGripper": "wrist"}
 
 
 def _stage(name: str) -> None:
@@ -67,6 +72,25 @@ def plot_losses(metrics: Path, out: Path) -> Path:
     return path
 
 
+def parse_cameras(items: Sequence[str]) -> dict[str, str]:
+    """``SIM[=NAME]`` items (``--cameras``) → {MetaWorld camera: dataset camera name}."""
+    from abot.sim.metaworld_suite import CAMERAS as SIM_CAMERAS
+
+    cameras: dict[str, str] = {}
+    for i, item in enumerate(items):
+        sim, _, name = item.partition("=")
+        name = name or sim
+        if sim not in SIM_CAMERAS:
+            raise ValueError(f"cameras[{i}]: {sim!r} is not a MetaWorld camera; one of "
+                             f"{', '.join(SIM_CAMERAS)}")  # fmt: skip
+        if sim in cameras or name in cameras.values():
+            raise ValueError(f"cameras[{i}]: {item!r} repeats a camera or a name")
+        cameras[sim] = name
+    if not cameras:
+        raise ValueError("cameras: give at least one, e.g. corner=main")
+    return cameras
+
+
 def run(
     out: str | Path = "runs/demo",
     episodes: int = 20,
@@ -77,6 +101,7 @@ def run(
     tasks: tuple[str, ...] = tuple(TRAIN_TASKS),
     state: bool = False,
     noise: float = 0.0,
+    cameras: dict[str, str] | None = None,
 ) -> int:
     from abot.data.convert import convert
     from abot.data.loader import UniActDataset
@@ -92,15 +117,21 @@ def run(
     t0 = time.perf_counter()
     times: dict[str, float] = {}
     raw, uni = out / "data" / "metaworld", out / "data" / "uniact"
-    cameras = {} if state else CAMERAS
+    if state and cameras:
+        raise ValueError("cameras: --state records no images; leave --cameras out")
+    cameras = {} if state else dict(cameras or CAMERAS)
     _stage(f"1. record {len(tasks)} MetaWorld tasks with the scripted experts "
            f"({episodes} episodes per task)")  # fmt: skip
     t = time.perf_counter()
-    if not (raw / META_SIM).is_file():
+    if (raw / META_SIM).is_file():
+        recorded = json.loads((raw / META_SIM).read_text())["cameras"]
+        if recorded != list(cameras):
+            raise ValueError(f"cameras: {raw} was recorded with {recorded}, not "
+                             f"{list(cameras)}; choose another --out")  # fmt: skip
+        print(f"{raw} is complete; kept")
+    else:
         record("metaworld", list(tasks), episodes, raw, cameras=list(cameras), size=64,
                seed=seed, noise=noise, workers=workers)  # fmt: skip
-    else:
-        print(f"{raw} is complete; kept")
     times["record"] = time.perf_counter() - t
     _stage("2. convert to UniACT")
     t = time.perf_counter()

@@ -3,7 +3,10 @@
 import json
 from pathlib import Path
 
+import pytest
+
 from abot.cli import main
+from abot.demo import parse_cameras
 
 TINY = ["--set", "size=tiny", "--set", "batch_size=8", "--set", "k_draws=1", "--set",
         "val_frames=16", "--set", "progress=false"]  # fmt: skip
@@ -36,6 +39,21 @@ def test_demo_runs_end_to_end_at_toy_scale(tmp_path, capsys):
     assert (out / "loss_curves.png").is_file() and list((out / "sampling").glob("*.png"))
     assert list((out / "eval" / "videos").glob("*.gif"))
     assert main(args) == 0  # a rerun reuses every finished stage
+    assert main([*args, "--cameras", "corner=main"]) == 2  # not what that folder recorded
+    assert "was recorded with ['corner', 'behindGripper']" in capsys.readouterr().err
+
+
+def test_demo_cameras_are_checked(capsys):
+    got = parse_cameras(["corner=main", "topview"])
+    assert got == {"corner": "main", "topview": "topview"}
+    with pytest.raises(ValueError, match=r"cameras\[1\]: 'side' is not a MetaWorld camera"):
+        parse_cameras(["corner", "side=x"])
+    with pytest.raises(ValueError, match=r"cameras\[1\]: 'topview=main' repeats"):
+        parse_cameras(["corner=main", "topview=main"])
+    with pytest.raises(ValueError, match="at least one"):
+        parse_cameras([])
+    assert main(["demo", "--state", "--cameras", "corner"]) == 2
+    assert "--state records no images" in capsys.readouterr().err
 
 
 def test_state_demo_runs_without_cameras(tmp_path, capsys):
