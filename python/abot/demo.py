@@ -124,10 +124,16 @@ def run(
            f"({episodes} episodes per task)")  # fmt: skip
     t = time.perf_counter()
     if (raw / META_SIM).is_file():
-        recorded = json.loads((raw / META_SIM).read_text())["cameras"]
-        if recorded != list(cameras):
-            raise ValueError(f"cameras: {raw} was recorded with {recorded}, not "
-                             f"{list(cameras)}; choose another --out")  # fmt: skip
+        meta = json.loads((raw / META_SIM).read_text())
+        recorded = {"tasks": list(meta["per_task"]), "cameras": meta["cameras"],
+                    "seed": meta["seed"], "noise": meta.get("noise", 0.0),
+                    "episodes": max(c["attempted"] for c in meta["per_task"].values())}  # fmt: skip
+        wanted = {"tasks": list(tasks), "cameras": list(cameras), "seed": seed, "noise": noise,
+                  "episodes": episodes}  # fmt: skip
+        for key, value in wanted.items():
+            if recorded[key] != value:
+                raise ValueError(f"{key}: {raw} was recorded with {recorded[key]}, not {value}; "
+                                 "choose another --out")  # fmt: skip
         print(f"{raw} is complete; kept")
     else:
         record("metaworld", list(tasks), episodes, raw, cameras=list(cameras), size=64,

@@ -41,6 +41,8 @@ def test_demo_runs_end_to_end_at_toy_scale(tmp_path, capsys):
     assert main(args) == 0  # a rerun reuses every finished stage
     assert main([*args, "--cameras", "corner=main"]) == 2  # not what that folder recorded
     assert "was recorded with ['corner', 'behindGripper']" in capsys.readouterr().err
+    assert main([*args, "--seed", "1"]) == 2  # nor any other recording setting
+    assert "seed: " in capsys.readouterr().err
 
 
 def test_demo_cameras_are_checked(capsys):
