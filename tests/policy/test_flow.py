@@ -118,3 +118,35 @@ def test_named_sizes():
         ActionExpert(CONFIGS["tiny"])(
             torch.zeros(1, 8, 14), torch.zeros(1), torch.zeros(1, 14), torch.zeros(1, 1, 64)
         )
+
+
+def test_a_shared_condition_gives_the_loss_and_gradients_of_a_repeated_one():
+    # The flow head passes the condition once per sample and the expert folds the k draws
+    # into one query sequence; that must be the same computation as repeating it k times.
+    torch.manual_seed(0)
+    cfg = CONFIGS["tiny"]
+    model = ActionExpert(cfg)
+    for p in model.parameters():  # the zero-initialised gates would hide the attention
+        torch.nn.init.normal_(p, std=0.2)
+    head = FlowHead(model, prediction="aml", k_draws=3)
+    a = torch.randn(B, cfg.horizon, cfg.action_dim)
+    mask = torch.ones_like(a, dtype=torch.bool)
+    state = torch.randn(B, cfg.state_dim)
+    cond = torch.randn(B, 5, cfg.cond_dim)
+    cond_mask = torch.tensor([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]], dtype=torch.bool)
+    results = []
+    for shared in (True, False):
+        model.zero_grad()
+        g = torch.Generator().manual_seed(7)
+        if shared:
+            loss = head.loss(a, mask, state, shared=(cond, cond_mask), generator=g)
+        else:
+            loss = head.loss(a, mask, state, cond, cond_mask, generator=g)
+        loss.backward()
+        results.append((loss.detach(), [p.grad.clone() for p in model.parameters()]))
+    (l1, g1), (l2, g2) = results
+    assert l1 > 0.1 and torch.allclose(l1, l2, rtol=1e-5)
+    for x, y in zip(g1, g2, strict=True):
+        assert torch.allclose(x, y, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="cond: 2 rows"):
+        model(torch.zeros(B, cfg.horizon, cfg.action_dim), torch.zeros(B), state, cond[:2])

@@ -219,10 +219,20 @@ def _cfg(data, out, **kw):
     return replace(base, **kw)
 
 
-def _weights(ckpt):
+def _weights(ckpt, name="model"):
     from safetensors.torch import load_file
 
-    return load_file(str(Path(ckpt) / "model.safetensors"))
+    return load_file(str(Path(ckpt) / f"{name}.safetensors"))
+
+
+def test_the_ema_follows_the_live_weights(mw_uniact, tmp_path):
+    # With a decay near 0 the average is the last step's weights; an average that had lost
+    # track of them would still hold the initial ones.
+    ckpt = train(_cfg(mw_uniact, tmp_path / "ema", max_steps=3, ema=1e-6))
+    live, ema = _weights(ckpt), _weights(ckpt, "ema")
+    moved = [k for k in live if not torch.equal(live[k], ema[k])]
+    assert all(torch.allclose(live[k], ema[k], atol=1e-5) for k in live)
+    assert moved  # lerp by 1 - 1e-6 is not an exact copy
 
 
 @pytest.mark.parametrize("workers", [0, 1])
@@ -232,6 +242,8 @@ def test_resumed_training_ends_with_the_same_weights(mw_uniact, tmp_path, worker
     train(_cfg(mw_uniact, tmp_path / "cut", workers=workers, max_steps=3))
     resumed = train(_cfg(mw_uniact, tmp_path / "cut", workers=workers))
     a, b = _weights(full), _weights(resumed)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    a, b = _weights(full, "ema"), _weights(resumed, "ema")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     rows = [json.loads(x) for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in rows if "loss" in r]

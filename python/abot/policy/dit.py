@@ -89,11 +89,17 @@ class Block(nn.Module):
     def forward(
         self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, cond_pad: torch.Tensor | None
     ) -> torch.Tensor:
-        # x (B, S, W); t (B, W); cond (B, L, C); cond_pad (B, L) True where padded
+        # x (B·k, S, W); t (B·k, W); cond (B, L, C); cond_pad (B, L) True where padded
         s1, g1, b1, s2, g2, b2 = self.ada(t)[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + s1) + b1
         if self.cross:
-            out, _ = self.attn(h, cond, cond, key_padding_mask=cond_pad, need_weights=False)
+            # Each query attends on its own, so the k draws of a sample can share one pass
+            # over its condition as one longer query sequence: the keys and values of the
+            # condition, the step's largest matmuls, are then computed once, not k times.
+            b, s, w = h.shape
+            q = h.reshape(len(cond), -1, w)
+            out, _ = self.attn(q, cond, cond, key_padding_mask=cond_pad, need_weights=False)
+            out = out.reshape(b, s, w)
         else:
             out, _ = self.attn(h, h, h, need_weights=False)
         x = x + g1 * out
@@ -130,11 +136,14 @@ class ActionExpert(nn.Module):
         cond: torch.Tensor,
         cond_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """noisy (B, H, A), tau (B,), state (B, S), cond (B, L, C), cond_mask (B, L) True where
-        a token is real; returns (B, H, A)."""
+        """noisy (B, H, A), tau (B,), state (B, S), cond (B', L, C), cond_mask (B', L) True where
+        a token is real; returns (B, H, A). B' may divide B: then each condition row serves
+        B / B' consecutive rows of noisy (the flow head's draws of one sample)."""
         b, h, _ = noisy.shape
         if h != self.cfg.horizon:
             raise ValueError(f"noisy: horizon {h}, the expert was built for {self.cfg.horizon}")
+        if len(cond) == 0 or b % len(cond):
+            raise ValueError(f"cond: {len(cond)} rows, expected a divisor of noisy's {b}")
         t = self.time(timestep_embedding(tau, self.cfg.width))
         tokens = torch.cat(
             [

@@ -74,7 +74,9 @@ class ImageEncoder(nn.Module):
         self.pos = nn.Parameter(torch.randn(64, dim) * 0.02)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = self.net(images.float() / 255.0 - 0.5)  # (B, dim, 8, 8)
+        # Channels-last runs the CPU convolutions about a tenth faster (docs/benchmarks.md).
+        x = (images.float() / 255.0 - 0.5).contiguous(memory_format=torch.channels_last)
+        x = self.net(x)  # (B, dim, 8, 8)
         return x.flatten(2).transpose(1, 2) + self.pos
 
 

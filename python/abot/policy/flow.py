@@ -67,14 +67,18 @@ class FlowHead(nn.Module):
         actions: torch.Tensor,
         mask: torch.Tensor,
         *context: torch.Tensor | None,
+        shared: tuple[torch.Tensor | None, ...] = (),
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Masked flow-matching loss of clean chunks ``actions`` (B, H, A) with ``mask``
-        (B, H, A); ``context`` goes to the predictor after (noisy, tau), repeated per draw."""
+        (B, H, A). The predictor gets (noisy, tau, *context, *shared): ``context`` repeated
+        per draw, ``shared`` once per sample (a predictor that takes it must accept B rows
+        against B * k_draws noisy chunks, the k draws of a sample consecutive)."""
         k = self.k_draws
         a = actions.repeat_interleave(k, dim=0)
         m = mask.repeat_interleave(k, dim=0).to(a.dtype)
         ctx = [c.repeat_interleave(k, dim=0) if c is not None else None for c in context]
+        ctx += list(shared)
         tau = self.sample_tau(len(a), generator, a.device).to(a.dtype)
         eps = torch.randn(a.shape, generator=generator, device=a.device, dtype=a.dtype)
         t = tau[:, None, None]

@@ -167,7 +167,7 @@ class AMLPolicy(nn.Module):
             state = self.expert_state(batch, cond.device, generator)
             out["flow"] = self.flow.loss(
                 batch[ACTION].to(cond.device).float(), batch[MASK].to(cond.device),
-                state, cond, cond_mask, generator=generator,
+                state, shared=(cond, cond_mask), generator=generator,
             )  # fmt: skip
         if self.fast is not None:
             if fast_tokens is None:

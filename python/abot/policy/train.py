@@ -461,6 +461,15 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             rows = (out / METRICS).read_text().splitlines()
             kept = [r for r in rows if r.strip() and json.loads(r)["step"] <= step]
             (out / METRICS).write_text("".join(x + "\n" for x in kept))
+    # The EMA update as two fused calls over lists (one op per tensor cost ~6 % of a step);
+    # state_dict() tensors share storage with the live weights, so the lists stay current.
+    averaged: tuple[list[torch.Tensor], list[torch.Tensor]] = ([], [])
+    copied: tuple[list[torch.Tensor], list[torch.Tensor]] = ([], [])
+    if ema is not None:
+        for k, v in model.state_dict().items():
+            pair = averaged if v.dtype.is_floating_point and k not in buffers else copied
+            pair[0].append(ema[k])
+            pair[1].append(v)
     ddp = (
         nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
         if world > 1 else model
@@ -501,11 +510,9 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             opt.step()
             if ema is not None:
                 with torch.no_grad():
-                    for k, v in model.state_dict().items():
-                        if v.dtype.is_floating_point and k not in buffers:
-                            ema[k].mul_(cfg.ema).add_(v.detach(), alpha=1 - cfg.ema)
-                        else:
-                            ema[k].copy_(v)
+                    torch._foreach_lerp_(averaged[0], averaged[1], 1 - cfg.ema)
+                    if copied[0]:
+                        torch._foreach_copy_(copied[0], copied[1])
             step += 1
             seen += len(batch["action"]) * world
             if bar is not None:
