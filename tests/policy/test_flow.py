@@ -75,16 +75,22 @@ def test_time_schedules():
         FlowHead(lambda x, t: x, prediction="eps")
 
 
-def test_the_expert_trains_and_samples_with_masks():
-    torch.manual_seed(0)
-    cfg = CONFIGS["tiny"]
-    model = ActionExpert(cfg)
-    head = FlowHead(model, prediction="aml", k_draws=2)
+def _expert_batch(cfg):
+    """Chunks, their mask, states, and 5 condition tokens per sample, some of them padding."""
     a = torch.randn(B, cfg.horizon, cfg.action_dim)
     mask = torch.ones_like(a, dtype=torch.bool)
     state = torch.randn(B, cfg.state_dim)
     cond = torch.randn(B, 5, cfg.cond_dim)
     cond_mask = torch.tensor([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]], dtype=torch.bool)
+    return a, mask, state, cond, cond_mask
+
+
+def test_the_expert_trains_and_samples_with_masks():
+    torch.manual_seed(0)
+    cfg = CONFIGS["tiny"]
+    model = ActionExpert(cfg)
+    head = FlowHead(model, prediction="aml", k_draws=2)
+    a, mask, state, cond, cond_mask = _expert_batch(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     first = None
     for _ in range(60):
@@ -129,11 +135,7 @@ def test_a_shared_condition_gives_the_loss_and_gradients_of_a_repeated_one():
     for p in model.parameters():  # the zero-initialised gates would hide the attention
         torch.nn.init.normal_(p, std=0.2)
     head = FlowHead(model, prediction="aml", k_draws=3)
-    a = torch.randn(B, cfg.horizon, cfg.action_dim)
-    mask = torch.ones_like(a, dtype=torch.bool)
-    state = torch.randn(B, cfg.state_dim)
-    cond = torch.randn(B, 5, cfg.cond_dim)
-    cond_mask = torch.tensor([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1], [1, 0, 0, 0, 0]], dtype=torch.bool)
+    a, mask, state, cond, cond_mask = _expert_batch(cfg)
     results = []
     for shared in (True, False):
         model.zero_grad()
