@@ -181,14 +181,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--noise", type=float, default=0.0, help="recording noise (abot sim record --noise)"
     )
     demo.add_argument(
-        "--dagger",
-        type=int,
-        default=0,
-        metavar="N",
-        help="after half the training steps, the policy drives N episodes per task, the experts "
-        "label them, and the second half trains on both recordings (0: off)",
-    )
-    demo.add_argument(
         "--cameras",
         nargs="+",
         metavar="SIM[=NAME]",
@@ -308,7 +300,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             cameras = parse_cameras(args.cameras) if args.cameras is not None else None
             return run(out, args.episodes, args.eval_episodes, args.seed, args.workers,
                        args.set, tasks, state=args.state, noise=args.noise,
-                       cameras=cameras, relabel_episodes=args.dagger)  # fmt: skip
+                       cameras=cameras)  # fmt: skip
         if args.command == "fk-demo":
             from abot.fk_demo import run as fk_run
 

@@ -41,21 +41,14 @@ def _stage(name: str) -> None:
     print(f"\n== {name} ==", flush=True)
 
 
-def plot_losses(metrics: Sequence[Path], out: Path) -> Path:
-    """Training loss (log scale) and validation MAE against steps; the runs in ``metrics``
-    follow one another (a dashed line marks where each later one starts)."""
+def plot_losses(metrics: Path, out: Path) -> Path:
+    """Training loss (log scale) and validation MAE against steps."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows, starts, offset = [], [], 0
-    for path in metrics:
-        run = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-        rows += [{**r, "step": r["step"] + offset} for r in run]
-        if offset:
-            starts.append(offset)
-        offset += max((r["step"] for r in run), default=0)
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
     train = [r for r in rows if "loss" in r]
     val = [r for r in rows if "validation" in r and r["validation"]]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -72,9 +65,6 @@ def plot_losses(metrics: Sequence[Path], out: Path) -> Path:
     axes[1].set(yscale="log", xlabel="step", ylabel="MAE (m / gripper 0-1)",
                 title="validation MAE (unified units)")  # fmt: skip
     axes[1].legend()
-    for ax in axes:
-        for x in starts:
-            ax.axvline(x, color="grey", linestyle="--", linewidth=1)
     fig.tight_layout()
     path = out / "loss_curves.png"
     fig.savefig(path, dpi=110)
@@ -101,23 +91,6 @@ def parse_cameras(items: Sequence[str]) -> dict[str, str]:
     return cameras
 
 
-def _convert(raws: Sequence[Path], uni: Path, cameras: dict[str, str], workers: int) -> None:
-    """The recordings → one UniACT dataset at ``uni`` (kept if complete), the cameras renamed."""
-    from abot.data.convert import convert
-    from abot.data.source import parse_source
-
-    if (uni / "meta" / "abot_stats.json").is_file():
-        print(f"{uni} is complete; kept")
-        return
-    keys = {f"observation.images.{c}": name for c, name in cameras.items()}
-    sources = []
-    for raw in raws:
-        src = parse_source(f"metaworld:{raw}")
-        kept = tuple(c for c in src.exclude_cameras if c not in keys)
-        sources.append(replace(src, cameras=keys, exclude_cameras=kept))
-    convert(sources, uni, workers=workers)
-
-
 def run(
     out: str | Path = "runs/demo",
     episodes: int = 20,
@@ -129,12 +102,13 @@ def run(
     state: bool = False,
     noise: float = 0.0,
     cameras: dict[str, str] | None = None,
-    relabel_episodes: int = 0,
 ) -> int:
+    from abot.data.convert import convert
     from abot.data.loader import UniActDataset
     from abot.data.sampling import FrameIndex
     from abot.data.sampling_report import write_report
-    from abot.policy.evaluate import closed_loop, mae_table, relabel, validation_mae
+    from abot.data.source import parse_source
+    from abot.policy.evaluate import closed_loop, mae_table, validation_mae
     from abot.policy.train import RECIPES, override, train
     from abot.sim.evaluate import table
     from abot.sim.record import META_SIM, record
@@ -167,7 +141,14 @@ def run(
     times["record"] = time.perf_counter() - t
     _stage("2. convert to UniACT")
     t = time.perf_counter()
-    _convert([raw], uni, cameras, workers)
+    if not (uni / "meta" / "abot_stats.json").is_file():
+        src = parse_source(f"metaworld:{raw}")
+        keys = {f"observation.images.{c}": name for c, name in cameras.items()}
+        kept = tuple(c for c in src.exclude_cameras if c not in keys)
+        src = replace(src, cameras=keys, exclude_cameras=kept)
+        convert([src], uni, workers=workers)
+    else:
+        print(f"{uni} is complete; kept")
     times["convert"] = time.perf_counter() - t
     _stage("3. sampling diagnostics")
     ds = UniActDataset(uni, cameras=())
@@ -182,37 +163,8 @@ def run(
         # The goal is in the native state: no shortcut to break, and runs before had none.
         cfg = replace(cfg, cameras=(), native_state=True, state_dropout=0.0)
     cfg = override(cfg, overrides or [])
-    if relabel_episodes:
-        first = replace(cfg, max_steps=cfg.max_steps // 2)
-        ckpt = train(first)
-        times["train"] = time.perf_counter() - t
-        _stage(f"4b. DAgger: the policy drives {relabel_episodes} episodes per task, the "
-               "experts label them; train on both recordings")  # fmt: skip
-        t = time.perf_counter()
-        driven, both = out / "data" / "metaworld-driven", out / "data" / "uniact-driven"
-        if (driven / META_SIM).is_file():
-            meta = json.loads((driven / META_SIM).read_text())
-            n = max(c["attempted"] for c in meta["per_task"].values())
-            if (meta["driver"], n) != (str(ckpt), relabel_episodes):
-                raise ValueError(f"dagger: {driven} holds {n} episodes per task driven by "
-                                 f"{meta['driver']}, not {relabel_episodes} by {ckpt}; choose "
-                                 "another --out")  # fmt: skip
-            print(f"{driven} is complete; kept")
-        else:
-            relabel(ckpt, "metaworld", tuple(tasks), relabel_episodes, driven, seed=seed,
-                    workers=workers)  # fmt: skip
-        _convert([raw, driven], both, cameras, workers)
-        times["relabel"] = time.perf_counter() - t
-        t = time.perf_counter()
-        cfg = replace(cfg, data=str(both), out=f"{first.out}-driven", init=first.out,
-                      max_steps=cfg.max_steps - first.max_steps)  # fmt: skip
-        ckpt = train(cfg)
-        times["train"] += time.perf_counter() - t
-        stages = [first, cfg]
-    else:
-        ckpt = train(cfg)
-        times["train"] = time.perf_counter() - t
-        stages = [cfg]
+    ckpt = train(cfg)
+    times["train"] = time.perf_counter() - t
     print(f"checkpoint: {ckpt}")
     _stage("5. evaluate")
     t = time.perf_counter()
@@ -224,7 +176,7 @@ def run(
                           progress=False)  # fmt: skip
     times["evaluate"] = time.perf_counter() - t
     _stage("6. plots and summary")
-    loss_png = plot_losses([Path(c.out) / "metrics.jsonl" for c in stages], out)
+    loss_png = plot_losses(Path(cfg.out) / "metrics.jsonl", out)
     result: dict[str, Any] = {
         "closed_loop": summary, "validation_mae": mae, "checkpoint": str(ckpt),
         "seconds": {**times, "total": time.perf_counter() - t0}, "config": cfg.__dict__,

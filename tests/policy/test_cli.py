@@ -70,27 +70,3 @@ def test_state_demo_runs_without_cameras(tmp_path, capsys):
     assert state["policy"]["native_state"] == 39 and state["policy"]["cameras"] == []
     info = json.loads((out / "data" / "metaworld" / "meta" / "info.json").read_text())
     assert not [k for k in info["features"] if k.startswith("observation.images.")]
-
-
-def test_dagger_demo_trains_its_second_half_on_driven_episodes_too(tmp_path, capsys):
-    out = tmp_path / "demo-dagger"
-    args = ["demo", "--state", "--out", str(out), "--episodes", "2", "--eval-episodes", "1",
-            "--tasks", "reach-v3", "--dagger", "1", *TINY, "--set", "max_steps=4",
-            "--set", "workers=0"]  # fmt: skip
-    assert main(args) == 0
-    assert "4b. DAgger" in capsys.readouterr().out
-    summary = json.loads((out / "demo_summary.json").read_text())
-    ckpt = Path(summary["checkpoint"])
-    assert ckpt.parent.parent == out / "train-driven" and "relabel" in summary["seconds"]
-    first = json.loads((out / "train" / "config.json").read_text())
-    second = json.loads((out / "train-driven" / "config.json").read_text())
-    assert (first["max_steps"], second["max_steps"]) == (2, 2)
-    assert second["init"] == str(out / "train") and second["data"].endswith("uniact-driven")
-    driven = json.loads((out / "data" / "metaworld-driven" / "meta" / "abot_sim.json").read_text())
-    assert driven["driver"] == str(out / "train" / "checkpoints" / "step_0000002")
-    assert [e["task"] for e in driven["episodes"]] == ["reach-v3"]
-    mix = json.loads((out / "data" / "uniact-driven" / "meta" / "abot_stats.json").read_text())
-    assert set(mix["datasets"]) == {"metaworld", "metaworld-driven"}
-    assert main(args) == 0  # a rerun reuses every finished stage
-    assert main([*args[:-4], "--dagger", "2", *args[-4:]]) == 2
-    assert "holds 1 episodes per task driven by" in capsys.readouterr().err

@@ -301,12 +301,9 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
 
 
 def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, tmp_path):
-    from abot.data.lerobot_io import fixed_list, read_columns
     from abot.data.loader import UniActDataset
-    from abot.policy.evaluate import closed_loop, relabel, validation_mae
+    from abot.policy.evaluate import closed_loop, validation_mae
     from abot.policy.inference import TrainedPolicy
-    from abot.sim.metaworld_suite import MetaWorldEnv
-    from abot.sim.suites import RELABEL, episode_seed
     from abot_core.codec import to_unified
 
     ckpt = train(_cfg(mw_uniact, tmp_path / "run", max_steps=3))
@@ -339,18 +336,6 @@ def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, 
     r = json.loads((tmp_path / "eval" / "results.jsonl").read_text().splitlines()[0])
     assert summary["overall"]["episodes"] == 1 and r["steps"] > 0
     assert r["success"] or r["reason"].startswith("not solved")  # ran to the end, no fault
-
-    # DAgger's data step: the policy drives (from the camera it was trained on), the expert labels
-    driven = relabel(ckpt, "metaworld", ("reach-v3",), 1, tmp_path / "driven", workers=1,
-                     progress=False)  # fmt: skip
-    assert driven["driver"] == str(policy.path) and driven["cameras"] == ["corner"]
-    assert driven["episodes"][0]["seed"] == episode_seed(0, RELABEL, "reach-v3", 0)
-    table = read_columns(tmp_path / "driven", ["action", "observation.state"])
-    states, labels = fixed_list(table, "observation.state"), fixed_list(table, "action")
-    env = MetaWorldEnv("reach-v3", driven["episodes"][0]["seed"])
-    assert np.array_equal(env.reset(), states[0])
-    np.testing.assert_array_equal(env.expert()(states[0]), labels[0])
-    assert not np.allclose(states[1:, :3], states[0, :3])  # the hand moved under the policy
 
 
 def test_state_dropout_hides_proprioception_from_the_action_expert():

@@ -12,7 +12,7 @@ from abot.data.lerobot_io import fixed_list, read_columns, read_info
 from abot.data.source import Source
 from abot.sim import evaluate as ev
 from abot.sim.record import META_SIM, record
-from abot.sim.suites import EVAL, RECORD, RELABEL, episode_seed, get_suite
+from abot.sim.suites import EVAL, RECORD, episode_seed, get_suite
 
 MW_TASKS = ("reach-v3", "drawer-open-v3", "push-v3")
 
@@ -393,53 +393,3 @@ def test_recorded_states_are_the_observations_and_noise_perturbs_only_what_is_ex
             record("metaworld", [task], 1, tmp_path / "bad", noise=bad, progress=False)
     with pytest.raises(ValueError, match="noise: the aloha experts"):
         record("aloha", None, 1, tmp_path / "bad", noise=0.1, progress=False)
-
-
-class _Steady:
-    """A driver that holds one action and notes the images it was shown."""
-
-    def __init__(self, action):
-        self.action, self.seen = np.asarray(action, dtype=np.float64), []
-
-    def reset(self, task, instruction, seed):
-        self.seen.clear()
-
-    def act(self, observation):
-        self.seen.append({c: im.shape for c, im in observation["images"].items()})
-        return self.action[None]
-
-
-def test_a_driven_rollout_runs_the_driver_and_records_the_experts_labels(tmp_path):
-    from abot.sim.metaworld_suite import MetaWorldEnv
-    from abot.sim.record import rollout
-
-    task, seed = "reach-v3", episode_seed(3, RELABEL, "reach-v3", 0)
-    steady = _Steady([0.3, -0.2, 0.5, -1.0])
-    # (the driver's images are tested with a trained policy, in tests/policy)
-    record("metaworld", [task], 1, tmp_path / "d", cameras=[], seed=3, workers=1,
-           driver=lambda: steady, driver_name="steady", progress=False)  # fmt: skip
-    table = read_columns(tmp_path / "d", ["action", "observation.state"])
-    actions, recorded = fixed_list(table, "action"), fixed_list(table, "observation.state")
-    meta = json.loads((tmp_path / "d" / META_SIM).read_text())
-    assert meta["driver"] == "steady" and meta["failed_left_out"] == 0  # unsolved, yet kept
-    length = MetaWorldEnv(task, seed).max_steps
-    assert meta["episodes"] == [{"task": task, "index": 0, "seed": seed, "success": False,
-                                 "length": length}]  # fmt: skip
-    assert steady.seen == [{}] * length
-    env = MetaWorldEnv(task, seed)
-    expert, state = env.expert(), env.reset()
-    states, labels = [], []
-    for _ in range(length):  # the reach expert reads the live env too, so label while stepping
-        states.append(state)
-        labels.append(expert(state))
-        state = env.step(steady.action)[0]
-    np.testing.assert_array_equal(np.array(states), recorded)  # what ran is the driver's
-    np.testing.assert_array_equal(np.array(labels), actions)  # what is recorded, the expert's
-    assert np.abs(actions - steady.action).max() > 0.5
-
-    with pytest.raises(ValueError, match=r"driver: reach-v3 episode 0 step 0 gave \[nan"):
-        rollout("metaworld", task, 0, seed, [], 16, driver=lambda: _Steady([np.nan] * 4))
-    with pytest.raises(ValueError, match="driver: reach-v3 episode 0 step 0 gave .*not 4"):
-        rollout("metaworld", task, 0, seed, [], 16, driver=lambda: _Steady([0.0] * 3))
-    with pytest.raises(ValueError, match="noise: a driven rollout"):
-        rollout("metaworld", task, 0, seed, [], 16, noise=0.1, driver=lambda: steady)

@@ -73,31 +73,6 @@ def closed_loop(
     return evaluate(cfg, factory, out, workers=workers, progress=progress)
 
 
-def relabel(
-    checkpoint: str | Path,
-    suite: str,
-    tasks: tuple[str, ...] | None,
-    episodes: int,
-    out: str | Path,
-    *,
-    execute: int = 8,
-    seed: int = 0,
-    workers: int | None = None,
-    progress: bool = True,
-) -> dict[str, Any]:
-    """DAgger's data step: the checkpoint drives ``episodes`` episodes per task, rendering the
-    cameras it was trained on, and the suite's expert labels every state it reaches; written
-    as a new recording at ``out`` (:func:`abot.sim.record.record`). Returns its summary."""
-    from abot.policy.inference import TrainedPolicy, policy_factory
-    from abot.sim.record import record
-
-    probe = TrainedPolicy(checkpoint, execute=execute, seed=seed)
-    driver = functools.partial(policy_factory, str(probe.path), execute=execute, seed=seed)
-    return record(suite, tasks, episodes, out, cameras=list(probe.sim_cameras),
-                  size=probe.cfg.image_size or 128, seed=seed, driver=driver,
-                  driver_name=str(probe.path), workers=workers, progress=progress)  # fmt: skip
-
-
 def mae_table(v: dict[str, Any]) -> str:
     """Validation MAE as a plain-text table."""
     if not v:

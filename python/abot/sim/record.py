@@ -14,7 +14,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from abot.sim.render import check_rendering
-from abot.sim.suites import RECORD, RELABEL, episode_seed, get_suite, run_parallel
+from abot.sim.suites import RECORD, episode_seed, get_suite, run_parallel
 
 META_SIM = "meta/abot_sim.json"
 # Steps recorded after the task first succeeds, so a policy also learns to finish calmly.
@@ -54,7 +54,6 @@ def rollout(
     cameras: Sequence[str],
     size: int,
     noise: float = 0.0,
-    driver: Callable[[], Any] | None = None,
 ) -> Episode:
     """Runs the suite's expert on one seeded episode until success (+ a few steps) or the step
     limit, rendering ``cameras`` at every step.
@@ -62,23 +61,13 @@ def rollout(
     With ``noise`` > 0 the env executes the expert's action plus Gaussian noise of that std on
     the suite's ``noise_dims`` (drawn from the episode seed), while the episode records the
     expert's own action: the data then shows states off the expert's path labelled with how the
-    expert gets back (DART, Laskey et al. 2017).
-
-    With a ``driver`` (a factory of a policy as :mod:`abot.sim.evaluate` drives one, fed the
-    rendered ``cameras``) the env executes the driver's actions instead, and the episode
-    records the expert's action at every state the driver reaches (DAgger, Ross et al. 2011).
-    A driver that raises or returns a non-finite action ends the recording with the error."""
+    expert gets back (DART, Laskey et al. 2017)."""
     from abot.sim.render import Renderer
 
-    if driver is not None and noise:
-        raise ValueError("noise: a driven rollout executes the driver's actions; use noise 0")
     suite = get_suite(suite_name)
     env = suite.make(task, seed)
     state = env.reset()
     expert = env.expert()
-    policy = driver() if driver is not None else None
-    if policy is not None:
-        policy.reset(task, env.instruction, seed)
     dims = list(suite.noise_dims)
     rng = np.random.default_rng([seed, 1])  # not the env's own stream, seeded with seed alone
     renderer = Renderer(suite.physics(env)[0], size) if cameras else None
@@ -91,16 +80,7 @@ def rollout(
                 frames[c].append(renderer.render(data, c))
         action = np.asarray(expert(state), dtype=np.float64)
         executed = action
-        if policy is not None:
-            obs = {"state": state, "instruction": env.instruction, "env": env,
-                   "images": {c: frames[c][-1] for c in cameras}}  # fmt: skip
-            executed = np.asarray(policy.act(obs), dtype=np.float64).reshape(-1)
-            if executed.shape != action.shape or not np.isfinite(executed).all():
-                raise ValueError(
-                    f"driver: {task} episode {index} step {t} gave "
-                    f"{executed.tolist()}, not {len(action)} finite values"
-                )
-        elif noise:
+        if noise:
             executed = action.copy()
             executed[dims] += rng.normal(0.0, noise, len(dims))
         try:
@@ -144,17 +124,11 @@ def record(
     seed: int = 0,
     keep_failures: bool = False,
     noise: float = 0.0,
-    driver: Callable[[], Any] | None = None,
-    driver_name: str = "",
     workers: int | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Records ``episodes`` expert episodes of each task into a new dataset at ``out``;
     ``noise`` perturbs the executed actions, not the recorded ones (see :func:`rollout`).
-
-    With a ``driver`` (picklable; ``driver_name`` says what it is in the metadata) the driver
-    acts and the expert labels (:func:`rollout`); the episodes take their seeds from their own
-    stream, and every episode is kept, solved or not, since its labels are the expert's.
 
     Returns the summary stored in ``meta/abot_sim.json``.
 
@@ -182,16 +156,14 @@ def record(
     if out.exists():
         raise ValueError(f"{out} already exists; choose another --out or remove it")
     check_rendering()
-    purpose = RECORD if driver is None else RELABEL
     jobs = [
-        (suite.name, t, i, episode_seed(seed, purpose, t, i), cameras, size, noise, driver)
+        (suite.name, t, i, episode_seed(seed, RECORD, t, i), cameras, size, noise)
         for t in tasks
         for i in range(episodes)
     ]
     t0 = time.perf_counter()
     results = list(run_parallel(_rollout, jobs, workers, progress))
     seconds = time.perf_counter() - t0
-    keep_failures = keep_failures or driver is not None
     kept = [e for e in results if (keep_failures and len(e.actions)) or e.solved]
     if not kept:
         raise ValueError("no expert episode succeeded; nothing to write")
@@ -205,7 +177,6 @@ def record(
         "size": size,
         "cameras": cameras,
         "noise": noise,
-        "driver": driver_name if driver is not None else None,
         "episodes": [
             {
                 "task": e.task,
@@ -230,9 +201,8 @@ def record(
     (tmp / META_SIM).write_text(json.dumps(summary, indent=1))
     os.replace(tmp, out)
     if progress:
-        who = "expert" if driver is None else "driven"
         for t, c in summary["per_task"].items():
-            print(f"{t:32} {c['succeeded']}/{c['attempted']} {who} successes")
+            print(f"{t:32} {c['succeeded']}/{c['attempted']} expert successes")
         print(
             f"wrote {out}: {len(kept)} episodes, {summary['failed_left_out']} failed ones left "
             f"out; {summary['env_steps'] / seconds:.0f} env steps/s",

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-RECORD, EVAL, RELABEL = 0, 1, 2  # seed purposes
+RECORD, EVAL = 0, 1  # seed purposes
 
 
 @dataclass(frozen=True)
