@@ -132,9 +132,11 @@ class EmbeddedFeatures(FeatureProvider):
     def set_native_stats(self, x: np.ndarray) -> None:
         """Standardise the native state with the mean and std of the training frames ``x``
         (N, width); constant dims (padding among them) map to 0."""
-        mean, scale = standardisation(x)
-        self.native_mean.copy_(mean)
-        self.native_scale.copy_(scale)
+        x = np.asarray(x, dtype=np.float64)
+        mean, std = x.mean(axis=0), x.std(axis=0)
+        scale = np.where(std > 1e-8, 1.0 / np.maximum(std, 1e-8), 0.0)
+        self.native_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.native_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
 
     def token_ids(self, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, max_words) word ids and their mask."""
@@ -170,14 +172,6 @@ class EmbeddedFeatures(FeatureProvider):
             tokens.append(self.native(x)[:, None])
             masks.append(torch.ones(len(ids), 1, dtype=torch.bool, device=device))
         return torch.cat(tokens, dim=1), torch.cat(masks, dim=1)
-
-
-def standardisation(x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-dim mean and 1/std of the frames ``x`` (N, width); constant dims get scale 0."""
-    x = np.asarray(x, dtype=np.float64)
-    mean, std = x.mean(axis=0), x.std(axis=0)
-    scale = np.where(std > 1e-8, 1.0 / np.maximum(std, 1e-8), 0.0)
-    return torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(scale, dtype=torch.float32)
 
 
 def vocabulary(instructions: Sequence[str]) -> list[str]:

@@ -6,12 +6,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-import numpy as np
 import torch
 from torch import nn
 
 from abot.policy.dit import CONFIGS, ActionExpert
-from abot.policy.features import NATIVE_STATE, EmbeddedFeatures, FeatureProvider, standardisation
+from abot.policy.features import EmbeddedFeatures, FeatureProvider
 from abot.policy.flow import PREDICTIONS, SCHEDULES, FlowHead
 
 HEADS = ("flow", "fast", "both")
@@ -49,13 +48,6 @@ class PolicyConfig:
     # along an expert's path gives away where it is heading, and an image policy that learns
     # that shortcut never looks for its goal (docs/results.md, "proprioception").
     state_dropout: float = 0.0
-    # Width of the source's own state vector (``observation.native_state``) that a probe on the
-    # condition tokens learns to predict while training (0 off). It is a training target, never
-    # an input: MetaWorld's observation holds the objects' poses and the goal, and predicting
-    # them makes the image encoder locate what the behaviour-cloning loss alone leaves vague
-    # (docs/results.md, "state probe").
-    state_probe: int = 0
-    probe_weight: float = 1.0  # the probe's loss weight against the flow / FAST losses
     fast_vocab: int = 0  # FAST tokenizer vocabulary (set by the trainer)
     fast_len: int = 0  # longest FAST sequence the token head decodes
 
@@ -74,9 +66,6 @@ class PolicyConfig:
         if self.state_dropout and self.state_token:
             raise ValueError("state_dropout hides the state from the action expert only; "
                              "with state_token the features would still show it")  # fmt: skip
-        if self.state_probe < 0 or not self.probe_weight > 0:
-            raise ValueError(f"state_probe must be >= 0 and probe_weight > 0, got "
-                             f"{self.state_probe}, {self.probe_weight}")  # fmt: skip
         if self.horizon < 1 or self.steps < 1:
             raise ValueError(f"horizon and steps must be >= 1, got {self.horizon}, {self.steps}")
         if not (self.features == "embedded" or self.features.startswith("vlm:")):
@@ -129,42 +118,6 @@ def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
     return Fused3D(base, encoder, dim3, mode=cfg.fusion)
 
 
-class StateProbe(nn.Module):
-    """Predicts the standardised native state from the condition tokens: a few learned queries
-    attend to them, an MLP reads the queries out. Its loss is the mean squared error over the
-    dims that vary in the training frames (:meth:`set_stats`)."""
-
-    def __init__(self, dim: int, width: int, queries: int = 4, heads: int = 4) -> None:
-        super().__init__()
-        self.queries = nn.Parameter(torch.randn(queries, dim) * 0.02)
-        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
-        self.norm = nn.LayerNorm(dim)
-        self.out = nn.Sequential(
-            nn.Linear(queries * dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, width)
-        )
-        self.register_buffer("mean", torch.zeros(width))
-        self.register_buffer("scale", torch.ones(width))
-
-    def set_stats(self, x: np.ndarray) -> None:
-        """Standardise the targets with the training frames ``x`` (N, width)."""
-        mean, scale = standardisation(x)
-        self.mean.copy_(mean)
-        self.scale.copy_(scale)
-
-    def forward(self, cond: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(B, width) predictions of the standardised state."""
-        kv = self.norm(cond)
-        q = self.queries[None].expand(len(cond), -1, -1)
-        h, _ = self.attn(q, kv, kv, key_padding_mask=~mask, need_weights=False)
-        return self.out(h.flatten(1))
-
-    def loss(self, cond: torch.Tensor, mask: torch.Tensor, native: torch.Tensor) -> torch.Tensor:
-        target = (native.float() - self.mean) * self.scale
-        live = (self.scale > 0).to(target.dtype)
-        err = (self(cond, mask).float() - target) ** 2 * live
-        return err.sum(-1).mean() / live.sum().clamp(min=1.0)
-
-
 class AMLPolicy(nn.Module):
     """Features + action expert (+ FAST head); works on normalised unified batches."""
 
@@ -187,7 +140,6 @@ class AMLPolicy(nn.Module):
                 raise ValueError("head 'fast' needs fast_vocab and fast_len (set by the trainer)")
             self.fast = FastHead(self.features.dim, cfg.fast_vocab, cfg.fast_len, base.width // 2)
         self.null_state = nn.Parameter(torch.zeros(dit.state_dim)) if cfg.state_dropout else None
-        self.probe = StateProbe(self.features.dim, cfg.state_probe) if cfg.state_probe else None
 
     def expert_state(
         self, batch: dict[str, Any], device: torch.device, generator: torch.Generator | None
@@ -221,12 +173,6 @@ class AMLPolicy(nn.Module):
             if fast_tokens is None:
                 raise ValueError("head 'fast' needs the batch's FAST tokens")
             out["fast"] = self.fast.loss(fast_tokens.to(cond.device), cond, cond_mask)
-        if self.probe is not None:
-            if NATIVE_STATE not in batch:
-                raise ValueError(f"state_probe: the batch has no {NATIVE_STATE} to predict (load "
-                                 "the dataset with native_state=True)")  # fmt: skip
-            native = batch[NATIVE_STATE].to(cond.device)
-            out["probe"] = self.cfg.probe_weight * self.probe.loss(cond, cond_mask, native)
         out["loss"] = sum(out.values())  # type: ignore[assignment]
         return out
 

@@ -63,9 +63,6 @@ class TrainConfig:
     shift: int = 0  # random-shift augmentation; 4 px lost to 0 on both seeds (docs/results.md)
     dropout: float = 0.0
     state_dropout: float = 0.0  # share of samples trained without proprioception (1: never)
-    # Weight of the loss of a probe that predicts the native state from the condition tokens
-    # (0 off): a training target only (PolicyConfig.state_probe, docs/results.md).
-    state_probe: float = 0.0
     fast_scale: float = 10.0
     fast_vocab: int = 1024
     # data
@@ -102,8 +99,7 @@ class TrainConfig:
         native_dim: int = 0,
     ) -> PolicyConfig:
         return PolicyConfig(
-            image_size=image_size, native_state=native_dim if self.native_state else 0,
-            state_probe=native_dim if self.state_probe else 0, probe_weight=self.state_probe or 1.0,
+            image_size=image_size, native_state=native_dim,
             size=self.size, horizon=self.horizon, prediction=self.prediction,
             schedule=self.schedule, k_draws=self.k_draws, steps=self.steps, head=self.head,
             features=self.features, cameras=cameras, vocabulary=vocabulary,
@@ -216,7 +212,7 @@ class Data:
         self.ds = UniActDataset(
             cfg.data, horizon=cfg.horizon, mode=cfg.norm,  # type: ignore[arg-type]
             cameras=None if cfg.cameras is None else list(cfg.cameras),
-            native_state=cfg.native_state or cfg.state_probe > 0,
+            native_state=cfg.native_state,
         )  # fmt: skip
         index = FrameIndex.from_dataset(self.ds)
         rule = _split_rule(cfg.val_split)
@@ -434,14 +430,11 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         pcfg = replace(pcfg, fast_vocab=tokenizer.bpe_vocab_size, fast_len=2 * longest)
     model = AMLPolicy(pcfg).to(device)
     model.features.generator = gen  # type: ignore[assignment]
-    # An init= checkpoint loaded below brings its own statistics, which its weights were
-    # trained with.
-    if cfg.native_state and data.ds.native is not None:
-        # Under a 3D stream the embedded features sit inside Fused3D.
+    if data.ds.native is not None:
+        # Under a 3D stream the embedded features sit inside Fused3D. An init= checkpoint
+        # loaded below brings its own statistics, which its weights were trained with.
         embedded = getattr(model.features, "base", model.features)
         embedded.set_native_stats(data.ds.native[data.train_frames])  # type: ignore[operator]
-    if model.probe is not None and data.ds.native is not None:
-        model.probe.set_stats(data.ds.native[data.train_frames])
     if cfg.init and resume is None:
         src = latest_checkpoint(cfg.init)
         if src is None:
