@@ -94,16 +94,57 @@ def test_blank_and_blurred_frames():
     assert cl.check_frames(blurred[:3] + sharp[:5], CFG) is None
 
 
+def outliers(lengths, tasks=None):
+    return cl.length_outliers(np.array(lengths), CFG, tasks)[0].tolist()
+
+
 def test_abnormal_lengths():
-    lengths = np.array([100, 104, 98, 101, 99, 103, 400, 3])
-    assert cl.length_outliers(lengths, CFG).tolist() == [False] * 6 + [True, True]
-    assert not cl.length_outliers(np.array([50] * 9), CFG).any()
+    assert outliers([100, 104, 98, 101, 99, 103, 400, 3]) == [False] * 6 + [True, True]
+    assert not any(outliers([50] * 9))
     # Fixed-length data: a frame or two off is normal, a third longer is not.
-    assert not cl.length_outliers(np.array([400] * 95 + [399] * 5), CFG).any()
-    assert not cl.length_outliers(np.array([50] * 9 + [51]), CFG).any()
-    assert cl.length_outliers(np.array([50] * 9 + [70]), CFG).tolist() == [False] * 9 + [True]
-    few = np.array([100, 400, 10])  # too few episodes for a robust z-score: only too-short counts
-    assert cl.length_outliers(few, CFG).tolist() == [False, False, False]
+    assert not any(outliers([400] * 95 + [399] * 5))
+    assert not any(outliers([50] * 9 + [51]))
+    assert outliers([50] * 9 + [70]) == [False] * 9 + [True]
+    # Too few episodes for a robust z-score: only too-short counts.
+    assert outliers([100, 400, 10]) == [False, False, False]
+
+
+def test_abnormal_lengths_are_judged_within_each_task():
+    short, long = [30, 31, 29, 30, 32, 30, 31, 30], [120, 118, 122, 121, 119]
+    lengths = short + long + [400]
+    tasks = ["open the drawer"] * 8 + ["stack the blocks"] * 6
+    # Against the whole dataset the long task's ordinary episodes look abnormal too.
+    assert outliers(lengths) == [False] * 8 + [True] * 6
+    assert outliers(lengths, tasks) == [False] * 13 + [True]
+    flagged, median = cl.length_outliers(np.array(lengths), CFG, tasks)
+    assert median.tolist() == [30.0] * 8 + [120.5] * 6
+    # A task with fewer episodes than a robust z-score needs is judged against all of them.
+    lengths, tasks = [*short, 31, 400], [*tasks[:8], "wipe", "wipe"]
+    flagged, median = cl.length_outliers(np.array(lengths), CFG, tasks)
+    assert flagged.tolist() == [False] * 9 + [True]
+    assert median[8:].tolist() == [np.median(lengths)] * 2
+    # A scripted expert repeats itself to a frame, so its MAD is tiny: a retry 18 % longer
+    # than the median stays (the floor of the scale), one 54 % longer does not.
+    tight = [84, 85, 89, 90, 90, 90, 91, 93, 95]
+    assert outliers([*tight, 106]) == [False] * 10
+    assert outliers([*tight, 139]) == [False] * 9 + [True]
+    with pytest.raises(ValueError, match="tasks: 2 keys for 10 episodes"):
+        cl.length_outliers(np.array(lengths), CFG, tasks[:2])
+
+
+def test_a_long_task_keeps_its_episodes_end_to_end(tmp_path):
+    tasks = ("put the bowl on the plate", "open the top drawer", "stack the red block on the cup")
+    # Task 2 (episodes 2, 5, 8, 11, 14) takes four times as long; episode 11 is its outlier.
+    root = write_libero(
+        tmp_path / "mixed", episodes=15, tasks=tasks, size=16,
+        length=lambda e: 200 if e == 11 else (60 + e % 4 if e % 3 == 2 else 15 + e % 3),
+    )  # fmt: skip
+    report = convert([Source.from_preset("libero", root)], tmp_path / "out", workers=1)
+    d = report.to_dict()["datasets"]["mixed"]
+    assert d["dropped_by"] == {cl.ABNORMAL_LENGTH: 1} and d["kept"] == 14
+    (ep,) = [e for e in report.episodes if not e["kept"]]
+    assert ep["episode_index"] == 11
+    assert ep["details"] == [f"{cl.ABNORMAL_LENGTH}: 200 frames, its task's median 62"]
 
 
 def test_jumps_in_unified_actions_and_states():

@@ -12,7 +12,7 @@ import json
 import re
 import unicodedata
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import asdict, dataclass, field
 from functools import cache
 from pathlib import Path
@@ -76,12 +76,15 @@ class CleaningConfig:
     # rules cost a PNG decode each.
     frames_per_episode: int = 8
     # Robust z-score |0.6745 (L - median) / MAD| above which an episode length is abnormal
-    # (Iglewicz & Hoaglin's outlier rule); applied with at least `min_episodes_for_length`
-    # episodes in the dataset, since a median of fewer says little.
+    # (Iglewicz & Hoaglin's outlier rule), among the episodes of its task; applied with at
+    # least `min_episodes_for_length` episodes, since a median of fewer says little.
     max_length_z: float = 3.5
     min_episodes_for_length: int = 5
-    # Smallest scale of that z-score, as a share of the median length (see length_outliers).
-    min_length_scale: float = 0.05
+    # Smallest scale of that z-score, as a share of the median length: an episode within
+    # 3.5 x 10 % = 35 % of its task's median is never abnormal. A scripted expert repeats
+    # itself so closely that its MAD alone would drop an ordinary retry (door-open in 106
+    # frames where the median is 90: z = 3.6 at a 5 % floor).
+    min_length_scale: float = 0.1
     # Episodes shorter than this are dropped whatever the others: they hold no motion to learn.
     min_length: int = 5
     # Per-step end-effector motion (unified actions and consecutive unified states) above these
@@ -254,21 +257,43 @@ def sample_positions(length: int, cfg: CleaningConfig) -> np.ndarray:
 # --- numbers ----------------------------------------------------------------------------------
 
 
-def length_outliers(lengths: np.ndarray, cfg: CleaningConfig) -> np.ndarray:
-    """Which episodes of one dataset have an abnormal length (robust z-score, or too short)."""
+def length_outliers(
+    lengths: np.ndarray, cfg: CleaningConfig, tasks: Sequence[Hashable] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which episodes of one dataset have an abnormal length (robust z-score, or too short), and
+    the median each was judged against.
+
+    A multi-task dataset mixes tasks whose episodes differ in length by a factor of several, so
+    with ``tasks`` (one key per episode) an episode is judged among its own task's episodes:
+    against the whole dataset, the long tasks' ordinary episodes look abnormal. A task with
+    fewer than ``min_episodes_for_length`` episodes is judged against the whole dataset.
+    """
     lengths = np.asarray(lengths, dtype=np.float64)
     out = lengths < cfg.min_length
-    if len(lengths) >= cfg.min_episodes_for_length:
-        med = np.median(lengths)
-        mad = np.median(np.abs(lengths - med))
+    median = np.full(len(lengths), np.median(lengths) if len(lengths) else np.nan)
+    keys = [None] * len(lengths) if tasks is None else list(tasks)
+    if len(keys) != len(lengths):
+        raise ValueError(f"tasks: {len(keys)} keys for {len(lengths)} episodes")
+    groups: dict[Hashable, list[int]] = {}
+    for i, key in enumerate(keys):
+        groups.setdefault(key, []).append(i)
+    small = [i for g in groups.values() if len(g) < cfg.min_episodes_for_length for i in g]
+    judged = [g for g in groups.values() if len(g) >= cfg.min_episodes_for_length]
+    if small and len(lengths) >= cfg.min_episodes_for_length:
+        judged.append(small)  # against the whole dataset below
+    for g in judged:
+        ref = lengths if g is small else lengths[g]
+        med = np.median(ref)
+        mad = np.median(np.abs(ref - med))
         # With most lengths equal the MAD is 0; the mean absolute deviation then still
         # scales the few that differ (1.2533 makes it consistent for normal data, as 1.4826
-        # does for the MAD). The floor (5 % of the median, at least one frame) keeps
+        # does for the MAD). The floor (`min_length_scale` of the median, at least one frame) keeps
         # fixed-length datasets from dropping episodes a frame or two off.
-        scale = mad / 0.6745 if mad > 0 else 1.2533 * np.mean(np.abs(lengths - med))
+        scale = mad / 0.6745 if mad > 0 else 1.2533 * np.mean(np.abs(ref - med))
         scale = max(scale, cfg.min_length_scale * med, 1.0)
-        out |= np.abs(lengths - med) / scale > cfg.max_length_z
-    return out
+        out[g] |= np.abs(lengths[g] - med) / scale > cfg.max_length_z
+        median[g] = med
+    return out, median
 
 
 def jump(

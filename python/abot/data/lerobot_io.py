@@ -129,6 +129,8 @@ class Episodes:
     # Per video key: (E,) file and (E,) [from, to) seconds of each episode's segment.
     video_file: dict[str, list[Path]]
     video_span: dict[str, np.ndarray]  # (E, 2)
+    # Each episode's task texts (meta/episodes' optional ``tasks`` column), else None.
+    tasks: list[tuple[str, ...]] | None = None
 
     def video_seconds(self, pos: int) -> dict[str, float]:
         """Durations of episode ``pos``'s video segments per key."""
@@ -177,6 +179,7 @@ def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
         data_file=path(info["data_path"], col("data/chunk_index"), col("data/file_index")),
         video_file=video_file,
         video_span=video_span,
+        tasks=[tuple(t or ()) for t in cols["tasks"]] if "tasks" in cols else None,
     )
 
 
