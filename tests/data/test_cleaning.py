@@ -116,13 +116,14 @@ def test_abnormal_lengths_are_judged_within_each_task():
     # Against the whole dataset the long task's ordinary episodes look abnormal too.
     assert outliers(lengths) == [False] * 8 + [True] * 6
     assert outliers(lengths, tasks) == [False] * 13 + [True]
-    flagged, median = cl.length_outliers(np.array(lengths), CFG, tasks)
-    assert median.tolist() == [30.0] * 8 + [120.5] * 6
+    _, median, own = cl.length_outliers(np.array(lengths), CFG, tasks)
+    assert median.tolist() == [30.0] * 8 + [120.5] * 6 and own.all()
     # A task with fewer episodes than a robust z-score needs is judged against all of them.
     lengths, tasks = [*short, 31, 400], [*tasks[:8], "wipe", "wipe"]
-    flagged, median = cl.length_outliers(np.array(lengths), CFG, tasks)
+    flagged, median, own = cl.length_outliers(np.array(lengths), CFG, tasks)
     assert flagged.tolist() == [False] * 9 + [True]
     assert median[8:].tolist() == [np.median(lengths)] * 2
+    assert own.tolist() == [True] * 8 + [False] * 2
     # A scripted expert repeats itself to a frame, so its MAD is tiny: a retry 18 % longer
     # than the median stays (the floor of the scale), one 54 % longer does not.
     tight = [84, 85, 89, 90, 90, 90, 91, 93, 95]

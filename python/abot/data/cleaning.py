@@ -259,9 +259,9 @@ def sample_positions(length: int, cfg: CleaningConfig) -> np.ndarray:
 
 def length_outliers(
     lengths: np.ndarray, cfg: CleaningConfig, tasks: Sequence[Hashable] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Which episodes of one dataset have an abnormal length (robust z-score, or too short), and
-    the median each was judged against.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which episodes of one dataset have an abnormal length (robust z-score, or too short), the
+    median each was judged against, and whether that median was its own task's.
 
     A multi-task dataset mixes tasks whose episodes differ in length by a factor of several, so
     with ``tasks`` (one key per episode) an episode is judged among its own task's episodes:
@@ -271,29 +271,33 @@ def length_outliers(
     lengths = np.asarray(lengths, dtype=np.float64)
     out = lengths < cfg.min_length
     median = np.full(len(lengths), np.median(lengths) if len(lengths) else np.nan)
+    own_task = np.zeros(len(lengths), dtype=bool)
     keys = [None] * len(lengths) if tasks is None else list(tasks)
     if len(keys) != len(lengths):
         raise ValueError(f"tasks: {len(keys)} keys for {len(lengths)} episodes")
     groups: dict[Hashable, list[int]] = {}
     for i, key in enumerate(keys):
         groups.setdefault(key, []).append(i)
+    # (members, the lengths they are judged against)
+    judged = [(g, lengths[g]) for g in groups.values() if len(g) >= cfg.min_episodes_for_length]
+    if tasks is not None:
+        for g, _ in judged:
+            own_task[g] = True
     small = [i for g in groups.values() if len(g) < cfg.min_episodes_for_length for i in g]
-    judged = [g for g in groups.values() if len(g) >= cfg.min_episodes_for_length]
     if small and len(lengths) >= cfg.min_episodes_for_length:
-        judged.append(small)  # against the whole dataset below
-    for g in judged:
-        ref = lengths if g is small else lengths[g]
+        judged.append((small, lengths))
+    for g, ref in judged:
         med = np.median(ref)
         mad = np.median(np.abs(ref - med))
         # With most lengths equal the MAD is 0; the mean absolute deviation then still
         # scales the few that differ (1.2533 makes it consistent for normal data, as 1.4826
-        # does for the MAD). The floor (`min_length_scale` of the median, at least one frame) keeps
-        # fixed-length datasets from dropping episodes a frame or two off.
+        # does for the MAD). The floor (`min_length_scale` of the median, at least one
+        # frame) keeps fixed-length datasets from dropping episodes a frame or two off.
         scale = mad / 0.6745 if mad > 0 else 1.2533 * np.mean(np.abs(ref - med))
         scale = max(scale, cfg.min_length_scale * med, 1.0)
         out[g] |= np.abs(lengths[g] - med) / scale > cfg.max_length_z
         median[g] = med
-    return out, median
+    return out, median, own_task
 
 
 def jump(

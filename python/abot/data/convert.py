@@ -84,6 +84,7 @@ class _Plan:
     episodes: Episodes
     length_outlier: np.ndarray  # (E,) bool
     length_median: np.ndarray  # (E,) the median length each episode was judged against
+    length_own_task: np.ndarray  # (E,) bool: that median is its task's, not the dataset's
     subtasks: dict[int, list[tuple[int, int, str]]]
 
 
@@ -219,8 +220,8 @@ def _plan(index: int, source: Source, cfg: CleaningConfig) -> _Plan:
     info = source.check()
     episodes = read_episodes(source.root, info)
     subtasks = _read_subtasks(source, episodes) if source.subtasks else {}
-    outlier, median = cl.length_outliers(episodes.length, cfg, episodes.tasks)
-    return _Plan(index, source, info, episodes, outlier, median, subtasks)
+    outlier, median, own = cl.length_outliers(episodes.length, cfg, episodes.tasks)
+    return _Plan(index, source, info, episodes, outlier, median, own, subtasks)
 
 
 def _read_subtasks(source: Source, episodes: Episodes) -> dict[int, list[tuple[int, int, str]]]:
@@ -401,10 +402,8 @@ def _stage(job: tuple[int, int, Path], cfg: CleaningConfig) -> Path:
         details.append(f"{INVALID_VALUES}: {e}")
     if plan.length_outlier[pos]:
         dropped.append(cl.ABNORMAL_LENGTH)
+        among = "its task's" if plan.length_own_task[pos] else "the dataset's"
         med = plan.length_median[pos]
-        tasks = plan.episodes.tasks
-        own = tasks is not None and tasks.count(tasks[pos]) >= cfg.min_episodes_for_length
-        among = "its task's" if own else "the dataset's"
         details.append(f"{cl.ABNORMAL_LENGTH}: {length} frames, {among} median {med:g}")
     if not dropped and (why := cl.jump(unified, ustate, mask, cfg)) is not None:
         dropped.append(cl.ACTION_JUMP)
