@@ -122,6 +122,22 @@ def test_save_load_and_dict_round_trips(tmp_path):
     assert NormStats.from_dict(s.to_dict(sketch=True)).to_dict() == s.to_dict()
 
 
+def test_every_saved_quantile_comes_back(tmp_path):
+    x = rng.normal(size=(1_000, 3))
+    s = NormStats(3, quantiles=(0.01, 0.5, 0.99, 0.999)).update(x)
+    for sketch in (False, True):
+        path = tmp_path / f"s{sketch}.json"
+        s.save(path, sketch=sketch)
+        back = NormStats.load(path)
+        assert back.quantiles == [0.01, 0.5, 0.99, 0.999]
+        assert back.to_dict() == s.to_dict()
+        assert NormStats.from_dict(s.to_dict(sketch=sketch)).to_dict() == s.to_dict()
+    # Asking for fewer levels reads just those; asking for one not saved is an error.
+    assert set(NormStats.from_dict(s.to_dict(), (0.5,)).to_dict()) >= {"q50"}
+    with pytest.raises(ValueError, match=r"missing list \"q90\""):
+        NormStats.from_dict(s.to_dict(), (0.9,))
+
+
 @pytest.mark.parametrize("mode", ["min_max", "quantile", "mean_std"])
 def test_normalize_round_trip_zero_range_and_masks(mode):
     x = rng.normal(size=(5_000, 4)) * [1, 2, 0, 5] + [0, 1, 7, -2]  # dim 2 is constant
@@ -205,7 +221,8 @@ def test_corrupt_statistics_files(tmp_path):
         json.dumps({"mean": [0.0], "std": [1.0], "min": [0.0], "max": [1.0], "count": [3]})
     )
     with pytest.raises(ValueError, match=r"s\.json: missing list \"q01\""):
-        NormStats.load(p)
+        NormStats.load(p, quantiles=(0.01, 0.99))
+    assert NormStats.load(p).quantiles == []  # lerobot's v2.1 converter writes no quantiles
     p.write_text(
         json.dumps({"mean": [0.0, 1.0], "std": [1.0], "min": [0.0], "max": [1.0], "count": [3]})
     )

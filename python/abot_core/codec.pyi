@@ -62,17 +62,19 @@ class NormStats:
         ``abot_sketch``, the state that later merges need."""
     @staticmethod
     def from_dict(
-        d: dict[str, Any], quantiles: tuple[float, ...] | list[float] = (0.01, 0.99)
+        d: dict[str, Any], quantiles: tuple[float, ...] | list[float] | None = None
     ) -> NormStats:
         """Reads :meth:`to_dict`'s layout (or a lerobot feature entry). Without
-        ``abot_sketch`` the result normalises but cannot be updated or merged."""
+        ``abot_sketch`` the result normalises but cannot be updated or merged. ``quantiles``:
+        the levels to read, each required (default: every quantile key present)."""
     def save(self, path: str | PathLike[str], *, sketch: bool = False) -> None:
         """Writes :meth:`to_dict` as JSON."""
     @staticmethod
     def load(
-        path: str | PathLike[str], quantiles: tuple[float, ...] | list[float] = (0.01, 0.99)
+        path: str | PathLike[str], quantiles: tuple[float, ...] | list[float] | None = None
     ) -> NormStats:
-        """Reads a file written by :meth:`save` (or a lerobot stats.json feature entry)."""
+        """Reads a file written by :meth:`save` (or a lerobot stats.json feature entry);
+        ``quantiles`` as in :meth:`from_dict`."""
 
 def normalize(
     x: _In, stats: NormStats, mode: _Mode = "min_max", mask: _Mask | None = None, clip: bool = False

@@ -390,6 +390,19 @@ pub fn quantile_key(level: f64) -> String {
     }
 }
 
+/// The levels of the quantile keys in a stats object (`q50` → 0.5, `q99.9` → 0.999), ascending.
+fn saved_levels(obj: &serde_json::Map<String, serde_json::Value>) -> Vec<f64> {
+    let mut levels: Vec<f64> = obj
+        .keys()
+        .filter_map(|k| k.strip_prefix('q')?.parse::<f64>().ok())
+        .filter(|pct| (0.0..=100.0).contains(pct))
+        // Exact for the keys quantile_key writes (99.9 / 100 alone gives 0.9990000000000001).
+        .map(|pct| (pct * 1e10).round() / 1e12)
+        .collect();
+    levels.sort_by(f64::total_cmp);
+    levels
+}
+
 impl NormStats {
     /// Empty statistics over `dim` values per row, reporting the given quantile levels.
     pub fn new(dim: usize, quantiles: &[f64]) -> Result<Self> {
@@ -627,8 +640,13 @@ impl NormStats {
     }
 
     /// Reads [`NormStats::to_json`]'s layout. Without `abot_sketch` the result normalises but
-    /// cannot be updated or merged. `quantiles` are the levels to read (`q01`, `q99`, ...).
-    pub fn from_json(v: &serde_json::Value, quantiles: &[f64], origin: &str) -> Result<Self> {
+    /// cannot be updated or merged. `quantiles` are the levels to read (`q01`, `q99`, ...), each
+    /// required; `None` reads every quantile key the object holds, so nothing saved is lost.
+    pub fn from_json(
+        v: &serde_json::Value,
+        quantiles: Option<&[f64]>,
+        origin: &str,
+    ) -> Result<Self> {
         let bad = |message: String| CodecError::File {
             path: origin.to_owned(),
             message,
@@ -677,6 +695,14 @@ impl NormStats {
         if d == 0 {
             return Err(bad("no dimensions".into()));
         }
+        let saved;
+        let quantiles = match quantiles {
+            Some(q) => q,
+            None => {
+                saved = saved_levels(obj);
+                &saved
+            }
+        };
         let quantile_lists = quantiles
             .iter()
             .map(|&l| floats(&quantile_key(l)))
@@ -743,7 +769,7 @@ impl NormStats {
     }
 
     /// [`NormStats::from_json`] from text; `origin` names it in errors.
-    pub fn from_json_str(text: &str, quantiles: &[f64], origin: &str) -> Result<Self> {
+    pub fn from_json_str(text: &str, quantiles: Option<&[f64]>, origin: &str) -> Result<Self> {
         let v: serde_json::Value = serde_json::from_str(text).map_err(|e| CodecError::File {
             path: origin.to_owned(),
             message: format!("not valid JSON: {e}"),
@@ -761,7 +787,7 @@ impl NormStats {
     }
 
     /// Reads a file written by [`NormStats::save`] or lerobot's `stats.json` entry of a feature.
-    pub fn load(path: &std::path::Path, quantiles: &[f64]) -> Result<Self> {
+    pub fn load(path: &std::path::Path, quantiles: Option<&[f64]>) -> Result<Self> {
         let name = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| CodecError::File {
             path: name.clone(),

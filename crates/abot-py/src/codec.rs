@@ -114,13 +114,19 @@ impl NormStats {
     }
 
     /// Statistics from to_dict()'s layout (or a lerobot stats.json feature entry). Without
-    /// `abot_sketch` the result normalises but cannot be updated or merged.
+    /// `abot_sketch` the result normalises but cannot be updated or merged. `quantiles`: the
+    /// levels to read, each required (default: every quantile key present).
     #[staticmethod]
-    #[pyo3(signature = (d, quantiles = vec![0.01, 0.99]), text_signature = "(d, quantiles=(0.01, 0.99))")]
-    fn from_dict(py: Python<'_>, d: &Bound<'_, PyDict>, quantiles: Vec<f64>) -> PyResult<Self> {
+    #[pyo3(signature = (d, quantiles = None), text_signature = "(d, quantiles=None)")]
+    fn from_dict(
+        py: Python<'_>,
+        d: &Bound<'_, PyDict>,
+        quantiles: Option<Vec<f64>>,
+    ) -> PyResult<Self> {
         let text: String = py.import("json")?.call_method1("dumps", (d,))?.extract()?;
         Ok(Self {
-            inner: CoreStats::from_json_str(&text, &quantiles, "d").map_err(codec_to_py)?,
+            inner: CoreStats::from_json_str(&text, quantiles.as_deref(), "d")
+                .map_err(codec_to_py)?,
         })
     }
 
@@ -130,12 +136,13 @@ impl NormStats {
         self.inner.save(&path, sketch).map_err(codec_to_py)
     }
 
-    /// Reads a file written by save() (or a lerobot stats.json feature entry).
+    /// Reads a file written by save() (or a lerobot stats.json feature entry); `quantiles` as
+    /// in from_dict().
     #[staticmethod]
-    #[pyo3(signature = (path, quantiles = vec![0.01, 0.99]), text_signature = "(path, quantiles=(0.01, 0.99))")]
-    fn load(path: PathBuf, quantiles: Vec<f64>) -> PyResult<Self> {
+    #[pyo3(signature = (path, quantiles = None), text_signature = "(path, quantiles=None)")]
+    fn load(path: PathBuf, quantiles: Option<Vec<f64>>) -> PyResult<Self> {
         Ok(Self {
-            inner: CoreStats::load(&path, &quantiles).map_err(codec_to_py)?,
+            inner: CoreStats::load(&path, quantiles.as_deref()).map_err(codec_to_py)?,
         })
     }
 
@@ -161,7 +168,8 @@ impl NormStats {
     #[staticmethod]
     fn _from_json(text: &str, quantiles: Vec<f64>) -> PyResult<Self> {
         Ok(Self {
-            inner: CoreStats::from_json_str(text, &quantiles, "<pickle>").map_err(codec_to_py)?,
+            inner: CoreStats::from_json_str(text, Some(&quantiles), "<pickle>")
+                .map_err(codec_to_py)?,
         })
     }
 }
