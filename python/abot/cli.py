@@ -30,10 +30,23 @@ def _cleaning(pairs: list[str]) -> object:
 
 def _convert(args: argparse.Namespace) -> int:
     from abot.data.convert import convert
+    from abot.data.engine import Slurm
+    from abot.data.plan import Reencode
     from abot.data.source import parse_source
 
     sources = [parse_source(s) for s in args.sources]
-    convert(sources, args.out, cleaning=_cleaning(args.clean), workers=args.workers)  # type: ignore[arg-type]
+    slurm = None
+    if args.slurm_partition:
+        slurm = Slurm(
+            partition=args.slurm_partition, time=args.slurm_time, cpus_per_task=args.slurm_cpus,
+            mem_per_cpu_gb=args.slurm_mem, max_parallel=args.slurm_max_parallel,
+            env_command=args.slurm_env,
+        )  # fmt: skip
+    convert(
+        sources, args.out, cleaning=_cleaning(args.clean), workers=args.workers,  # type: ignore[arg-type]
+        reencode=Reencode(args.reencode, args.codec) if args.reencode else None,
+        copy_videos=args.copy_videos, episodes_per_task=args.episodes_per_task, slurm=slurm,
+    )  # fmt: skip
     return 0
 
 
@@ -243,7 +256,36 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="PRESET:ROOT (presets: libero, aloha) or a source .toml",
     )
     conv.add_argument("--out", required=True, help="output folder (must not exist)")
-    conv.add_argument("--workers", type=int, default=None, help="staging processes (default: CPUs)")
+    conv.add_argument(
+        "--workers", type=int, default=None, help="local task processes (default: CPUs)"
+    )
+    conv.add_argument(
+        "--episodes-per-task", type=int, default=64, help="episodes of one source per task"
+    )
+    conv.add_argument(
+        "--reencode",
+        type=int,
+        metavar="SIZE",
+        help="decode every kept frame, resize it to SIZE x SIZE and encode it again "
+        "(default: keep the sources' videos and PNG bytes as they are)",
+    )
+    conv.add_argument("--codec", choices=["av1", "h264"], default="av1", help="with --reencode")
+    conv.add_argument(
+        "--copy-videos", action="store_true", help="copy source videos (default: hard links)"
+    )
+    slurm = conv.add_argument_group(
+        "Slurm", "submit the tasks as a Slurm job array instead of running them here"
+    )
+    slurm.add_argument("--slurm-partition", help="the partition; submits instead of running")
+    slurm.add_argument("--slurm-time", default="04:00:00", help="time limit per task")
+    slurm.add_argument("--slurm-cpus", type=int, default=1, help="CPUs per task")
+    slurm.add_argument("--slurm-mem", type=int, default=4, help="GB of memory per CPU")
+    slurm.add_argument(
+        "--slurm-max-parallel", type=int, default=-1, help="tasks at once (default: no limit)"
+    )
+    slurm.add_argument(
+        "--slurm-env", help="shell command run first in each job (default: activate this venv)"
+    )
     conv.add_argument(
         "--clean",
         action="append",

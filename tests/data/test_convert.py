@@ -1,24 +1,25 @@
-"""Conversion: LeRobot sources → UniACT, reloaded by lerobot, values checked against the codec
-and Pinocchio, statistics against numpy, resumability after SIGKILL, atomicity, refusals."""
+"""Conversion: LeRobot sources → a UniACT mix, members reloaded by lerobot, values checked
+against the codec and Pinocchio, statistics against numpy, frames bit for bit against the
+sources', resumability after SIGKILL, task layouts, atomicity, refusals."""
 
 import hashlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 import textwrap
 
 import numpy as np
 import pinocchio as pin
-import pyarrow.parquet as pq
 import pytest
 from scipy.spatial.transform import Rotation
 
+from abot.data import cleaning as cl
 from abot.data.convert import ConversionError, convert
 from abot.data.lerobot_io import DatasetFormatError, fixed_list, read_columns, read_info
 from abot.data.source import PRESETS_DIR, Source, SourceError, parse_source
 from abot.data.stats import load_stats
+from abot.data.uniact import mix_columns
 from abot_core.codec import to_unified, unified_state
 from abot_core.rotation import rotvec_continuous
 
@@ -37,34 +38,58 @@ def uniact_rows(root):
         "action",
         "observation.state",
         "action_mask",
-        "dataset_index",
         "source_episode_index",
         "episode_index",
         "frame_index",
         "task_index",
         "subtask_index",
     ]
-    return read_columns(root, cols)
+    return mix_columns(root, cols)
 
 
-def test_lerobot_loads_the_output_back(mix):
+def same_output(a, b):
+    """Two conversions wrote the same mix: every file's bytes but the parquet files', whose
+    rows must be equal (parquet records the writer's version and row groups)."""
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    for f in files:
+        if f.suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            assert pq.read_table(a / f).equals(pq.read_table(b / f)), f
+        else:
+            assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
+def test_lerobot_loads_every_member_back(mix):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     out, report = mix
-    ds = LeRobotDataset(
-        "abot/mix", root=out, delta_timestamps={"action": [i / 20 for i in range(4)]}
-    )
     counts = report.to_dict()["datasets"]
-    assert ds.num_episodes == counts["libero"]["kept"] + counts["aloha"]["kept"] == 9
-    assert ds.num_frames == sum(24 + 3 * e for e in range(6)) + 3 * 30
-    item = ds[0]
+    lib = LeRobotDataset(
+        "abot/libero", root=out / "datasets" / "libero",
+        delta_timestamps={"action": [i / 20 for i in range(4)]},
+    )  # fmt: skip
+    alo = LeRobotDataset("abot/aloha", root=out / "datasets" / "aloha")
+    assert lib.num_episodes == counts["libero"]["kept"] == 6
+    assert alo.num_episodes == counts["aloha"]["kept"] == 3
+    assert lib.num_frames == sum(24 + 3 * e for e in range(6)) and alo.num_frames == 90
+    assert (lib.fps, alo.fps) == (20, 50)  # each member keeps its source's rate
+    item = lib[0]
     assert item["action"].shape == (4, 14) and item["observation.state"].shape == (14,)
     assert item["observation.images.main"].shape == (3, 32, 32)
     assert item["task"] == "put the bowl on the plate"
+    assert alo[0]["observation.images.main"].shape == (3, 32, 32)
     meta = json.loads((out / "meta" / "abot_sources.json").read_text())
+    assert meta["format"] == "uniact-2"
     assert [d["name"] for d in meta["datasets"]] == ["libero", "aloha"]
+    assert [d["path"] for d in meta["datasets"]] == ["datasets/libero", "datasets/aloha"]
     assert meta["embodiments"] == ["aloha_vx300s_joints", "franka_panda_osc"]
     assert meta["cameras"] == ["main", "wrist"]
+    # lerobot's own stats.json: exact over every dim of every frame.
+    a = fixed_list(read_columns(out / "datasets" / "aloha", ["action"]), "action")
+    st = json.loads((out / "datasets" / "aloha" / "meta" / "stats.json").read_text())["action"]
+    assert np.allclose(st["mean"], a.mean(0), atol=1e-12) and st["min"] == a.min(0).tolist()
 
 
 def test_unified_columns_equal_the_codec_on_the_source(mix, libero_root, aloha_root):
@@ -174,8 +199,9 @@ def test_conversion_never_writes_into_sources(tmp_path, libero_root):
 
 KILLER = """
 import os, signal, sys
-from pathlib import Path
-import abot.data.convert as c
+import abot.data.stage as stage
+import abot.data.uniact as uniact
+from abot.data.convert import convert
 from abot.data.source import Source
 phase, after = sys.argv[1], int(sys.argv[2])
 calls = [0]
@@ -186,57 +212,62 @@ def die_after(fn):
         calls[0] += 1
         return fn(*a, **k)
     return wrapped
-if phase == "stage":
-    c._stage = die_after(c._stage)
-elif phase == "aggregate":  # every shard written, killed before lerobot's aggregation
-    import lerobot.datasets.aggregate as agg
-    agg.aggregate_datasets = die_after(agg.aggregate_datasets)
-else:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    LeRobotDataset.save_episode = die_after(LeRobotDataset.save_episode)
+if phase == "task":  # inside a task, between two episodes
+    stage._episode = die_after(stage._episode)
+else:  # while the finished tasks' parts are being written out
+    uniact.MemberWriter._write = die_after(uniact.MemberWriter._write)
 if __name__ == "__main__":
-    writers = 3 if phase == "aggregate" else 1
-    src = Source.from_preset("libero", sys.argv[3])
-    c.convert([src], sys.argv[4], workers=1, writers=writers, progress=False)
+    src = Source.from_preset(sys.argv[5], sys.argv[3])
+    convert([src], sys.argv[4], workers=1, episodes_per_task=2, progress=False)
 """
 
 
-@pytest.mark.parametrize("phase", ["stage", "write", "aggregate"])
-def test_a_killed_conversion_resumes_without_losing_or_duplicating(tmp_path, libero_root, phase):
+def kill(tmp_path, phase, after, root, out, preset="libero"):
     script = tmp_path / "killer.py"
     script.write_text(textwrap.dedent(KILLER))
-    out = tmp_path / "out"
-    after = "0" if phase == "aggregate" else "3"
-    run = subprocess.run(
-        [sys.executable, str(script), phase, after, str(libero_root), str(out)],
+    return subprocess.run(
+        [sys.executable, str(script), phase, str(after), str(root), str(out), preset],
         capture_output=True,
         env={**os.environ, "HF_HUB_OFFLINE": "1"},
         timeout=300,
     )
+
+
+@pytest.mark.parametrize("phase", ["task", "finish"])
+def test_a_killed_conversion_resumes_without_losing_or_duplicating(tmp_path, libero_root, phase):
+    out = tmp_path / "out"
+    run = kill(tmp_path, phase, 3 if phase == "task" else 1, libero_root, out)
     assert run.returncode == -9, run.stderr.decode()[-2000:]
     assert not out.exists()  # a partial output is never taken for a complete one
     partial = tmp_path / "out.partial"
-    staged = sorted(partial.glob("staging/*/*.npz"))
-    assert len(staged) == (3 if phase == "stage" else 6)
-    assert not list(partial.glob("staging/*/*.tmp*"))
-    writers = None
-    if phase == "aggregate":
-        shards = sorted(p for p in (partial / "shards").iterdir() if p.is_dir())
-        assert len(shards) == 3 and not list((partial / "shards").glob("*.tmp"))
-        shutil.rmtree(shards[1])  # as if killed while writing it: that one is written again
-        writers = 3
+    records = sorted(partial.glob("parts/*.json"))
+    assert len(records) == (1 if phase == "task" else 3)  # 3 tasks of 2 episodes
+    assert not list(partial.glob("parts/*.tmp"))
+    if phase == "finish":
+        assert (partial / "out" / "datasets").is_dir()  # killed half-written
     convert(
-        [Source.from_preset("libero", libero_root)], out, workers=1, writers=writers, progress=False
-    )
+        [Source.from_preset("libero", libero_root)], out, workers=1, episodes_per_task=2,
+        progress=False,
+    )  # fmt: skip
     assert not partial.exists()
-    ref = tmp_path / "ref"
+    ref = tmp_path / "ref"  # one task, in another process
     convert([Source.from_preset("libero", libero_root)], ref, workers=2, progress=False)
-    a, b = uniact_rows(out), uniact_rows(ref)
-    assert a.equals(b)
+    same_output(out, ref)
+    a = uniact_rows(out)
     assert a["source_episode_index"].to_numpy().tolist() == sorted(
         a["source_episode_index"].to_numpy().tolist()
     )
     assert len(np.unique(a["episode_index"].to_numpy())) == 6
+
+
+def test_two_local_tasks_equal_one_task(tmp_path, mix, libero_root, aloha_root):
+    out, _ = mix
+    libero = Source.from_preset("libero", libero_root)
+    libero = Source(**{**libero.__dict__, "subtasks": "meta/subtasks.jsonl"})
+    split = tmp_path / "split"  # LIBERO in two tasks, run by two processes at once
+    convert([libero, Source.from_preset("aloha", aloha_root)], split, workers=2,
+            episodes_per_task=3, progress=False)  # fmt: skip
+    same_output(split, out)
 
 
 def test_a_different_conversion_into_the_same_partial_is_refused(tmp_path, libero_root, aloha_root):
@@ -246,32 +277,44 @@ def test_a_different_conversion_into_the_same_partial_is_refused(tmp_path, liber
     (tmp_path / "out.partial" / "plan.json").write_text("{}")
     with pytest.raises(ConversionError, match="different or unreadable conversion"):
         convert([Source.from_preset("libero", libero_root)], tmp_path / "out", progress=False)
-    # Staged with one action column, resumed with another: refused, naming what changed.
+    # Killed with one action column, resumed with another: refused, naming what changed.
     src = Source.from_preset("aloha", aloha_root)
-    script = tmp_path / "killer.py"
-    script.write_text(textwrap.dedent(KILLER).replace('"libero"', '"aloha"'))
-    subprocess.run(
-        [sys.executable, str(script), "stage", "1", str(aloha_root), str(tmp_path / "o2")],
-        capture_output=True,
-        env={**os.environ, "HF_HUB_OFFLINE": "1"},
-        timeout=300,
-    )
+    assert kill(tmp_path, "task", 1, aloha_root, tmp_path / "o2", "aloha").returncode == -9
     other = Source(**{**src.__dict__, "action_key": "observation.state"})
     with pytest.raises(ConversionError, match=r"differs in: sources\)"):
-        convert([other], tmp_path / "o2", progress=False)
+        convert([other], tmp_path / "o2", episodes_per_task=2, progress=False)
+    with pytest.raises(ConversionError, match=r"differs in: tasks\)"):  # another task layout
+        convert([src], tmp_path / "o2", episodes_per_task=3, progress=False)
     # A second run while the first holds the partial output is refused.
     with open(tmp_path / "o2.partial" / "lock", "w") as held:
         fcntl.flock(held, fcntl.LOCK_EX)
         with pytest.raises(ConversionError, match="in use by another conversion"):
-            convert([src], tmp_path / "o2", progress=False)
+            convert([src], tmp_path / "o2", episodes_per_task=2, progress=False)
 
 
-def test_ambiguous_or_mismatched_sources_are_refused_before_writing(
+def test_ambiguous_missing_or_mismatched_sources_are_refused_before_writing(
     tmp_path, libero_root, aloha_root
 ):
-    with pytest.raises(SourceError, match=r"aloha: .*shape \[14\], the spec describes 7"):
+    with pytest.raises(
+        SourceError, match=r"aloha: ambiguous_spec: .*shape \[14\], the spec describes 7"
+    ):
         convert([Source.from_preset("libero", aloha_root)], tmp_path / "o", progress=False)
     assert not (tmp_path / "o").exists() and not (tmp_path / "o.partial").exists()
+    # A missing or unreadable root has its own reason, and every refused source is named.
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SourceError) as e:
+        convert(
+            [Source.from_preset("libero", tmp_path / "nowhere"),
+             Source.from_preset("libero", tmp_path / "empty")],
+            tmp_path / "o", progress=False,
+        )  # fmt: skip
+    assert "nowhere: missing_source: " in str(e.value) and "no such folder" in str(e.value)
+    assert "empty: missing_source: " in str(e.value) and "no meta/info.json" in str(e.value)
+    broken = tmp_path / "broken"
+    (broken / "meta").mkdir(parents=True)
+    (broken / "meta" / "info.json").write_text("{not json")
+    with pytest.raises(SourceError, match=r"broken: unreadable_source: .*unreadable"):
+        convert([Source.from_preset("libero", broken)], tmp_path / "o", progress=False)
     # A spec that leaves a rotation's representation open is refused, not guessed.
     f = tmp_path / "src.toml"
     f.write_text(
@@ -293,7 +336,11 @@ def test_ambiguous_or_mismatched_sources_are_refused_before_writing(
     )
     rep = convert([excluded], tmp_path / "ex", workers=1, progress=False)
     assert rep.to_dict()["datasets"]["libero"]["refined_by"] == {"excluded_camera": 6}
-    assert "observation.images.wrist" not in read_info(tmp_path / "ex")["features"]
+    feats = read_info(tmp_path / "ex" / "datasets" / "libero")["features"]
+    assert "observation.images.main" in feats and "observation.images.wrist" not in feats
+    bad = Source(**{**src.__dict__, "name": "a/b"})
+    with pytest.raises(ConversionError, match="dataset name 'a/b'"):
+        convert([bad], tmp_path / "n", progress=False)
 
 
 def test_v2_datasets_are_detected_with_the_conversion_command(tmp_path):
@@ -334,51 +381,117 @@ def test_source_arguments_and_files(tmp_path, libero_root):
     }
 
 
-@pytest.mark.filterwarnings("ignore:The video decoding and encoding capabilities:UserWarning")
-def test_video_sources_convert_frame_exactly_to_their_decoded_frames(tmp_path):
+def fixture_with_drops(root, videos):
+    """6 episodes of 12 frames over several data and video files; episode 2 is too long and
+    episode 4's first camera is black, so cleaning drops both."""
     from abot.data.fixtures import write_libero
-    from abot.data.lerobot_io import EpisodeReader, read_episodes
 
-    root = write_libero(tmp_path / "vid", episodes=2, length=12, videos=True)
-    info = read_info(root)
-    rep = convert([Source.from_preset("libero", root)], tmp_path / "out", workers=1, progress=False)
-    assert rep.to_dict()["datasets"]["vid"]["kept"] == 2
-    reader = EpisodeReader(root, info, read_episodes(root, info))
-    frames = reader.images(1, "observation.images.image", np.arange(12))
+    def black(ep, t, frame):
+        if ep == 4:
+            frame["observation.images.image"] = np.zeros_like(frame["observation.images.image"])
+        return frame
+
+    return write_libero(root, episodes=6, length=lambda e: 60 if e == 2 else 12, size=32,
+                        videos=videos, edit=black, file_mb=0.004, video_mb=0.01)  # fmt: skip
+
+
+# lerobot's pyav backend goes through torchvision's deprecated video reader.
+TORCHVISION_VIDEO = "ignore:The video decoding and encoding capabilities:UserWarning"
+
+
+@pytest.mark.filterwarnings(TORCHVISION_VIDEO)
+@pytest.mark.parametrize("videos", [True, False], ids=["video", "png"])
+def test_frames_are_the_sources_bit_for_bit(tmp_path, videos):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    ref = LeRobotDataset("x/vid", root=root, video_backend="pyav")
-    got = ref[12]["observation.images.image"].numpy()  # (3, H, W) float in [0, 1]
-    assert np.abs(got.transpose(1, 2, 0) * 255 - frames[0]).max() <= 1.0
-    table = pq.read_table(next((tmp_path / "out" / "data").rglob("*.parquet")))
-    assert table.num_rows == 24
     from abot.data.loader import UniActDataset
 
-    stored = UniActDataset(tmp_path / "out")[12]["observation.images.main"].numpy()
-    assert np.array_equal(stored.transpose(1, 2, 0), frames[0])  # PNG: lossless
+    root = fixture_with_drops(tmp_path / "src", videos)
+    if videos:
+        assert len(list((root / "videos" / "observation.images.image").rglob("*.mp4"))) >= 2
+    assert len(list((root / "data").rglob("*.parquet"))) >= 2
+    out = tmp_path / "out"
+    rep = convert([Source.from_preset("libero", root)], out, workers=2, episodes_per_task=2,
+                  progress=False)  # fmt: skip
+    by = {e["episode_index"]: e for e in rep.episodes}
+    assert [e for e in by if not by[e]["kept"]] == [2, 4]
+    assert by[2]["dropped"] == ["abnormal_length"] and by[4]["dropped"] == ["blank_frames"]
+    member = out / "datasets" / "src"
+    backend = {"video_backend": "pyav"} if videos else {}
+    a = LeRobotDataset("x/src", root=root, **backend)
+    b = LeRobotDataset("x/out", root=member, **backend)
+    ours = UniActDataset(out)
+    assert b.num_episodes == 4 and len(b) == len(ours) == 48
+    src_rows = {}  # (source episode, frame) -> source dataset index
+    for i in range(len(a)):
+        item = a.hf_dataset[i]
+        src_rows[int(item["episode_index"]), int(item["frame_index"])] = i
+    for j in range(len(b)):
+        y = b[j]
+        x = a[src_rows[int(y["source_episode_index"]), int(y["frame_index"])]]
+        mine = ours.get_batch([j])
+        for src_key, cam in (("image", "main"), ("wrist_image", "wrist")):
+            assert torch_equal(x[f"observation.images.{src_key}"], y[f"observation.images.{cam}"])
+            got = mine[f"observation.images.{cam}"][0]  # (3, H, W) uint8
+            want = (y[f"observation.images.{cam}"].numpy() * 255).round().astype(np.uint8)
+            assert np.array_equal(got, want), (j, cam)
+    if videos:  # the encoded streams themselves are the source's
+        for f in (member / "videos").rglob("*.mp4"):
+            cam = {"main": "image", "wrist": "wrist_image"}[f.parts[-3].split(".")[-1]]
+            src = root / "videos" / f"observation.images.{cam}" / f.parts[-2] / f.name
+            assert f.read_bytes() == src.read_bytes()
+    else:  # and the PNG bytes
+        import pyarrow.parquet as pq
+
+        def pngs(folder, key):
+            tables = [pq.read_table(p, columns=[key]) for p in sorted(folder.rglob("*.parquet"))]
+            return {bytes(v["bytes"]) for t in tables for v in t[key].to_pylist()}
+
+        assert pngs(member / "data", "observation.images.main") < pngs(
+            root / "data", "observation.images.image"
+        )
 
 
-def test_sharded_writing_equals_one_writer(tmp_path, mix, libero_root, aloha_root):
-    out, _ = mix
-    libero = Source.from_preset("libero", libero_root)
-    libero = Source(**{**libero.__dict__, "subtasks": "meta/subtasks.jsonl"})
-    sharded = tmp_path / "sharded"
-    convert(
-        [libero, Source.from_preset("aloha", aloha_root)],
-        sharded,
-        workers=2,
-        writers=3,
-        progress=False,
-    )
-    a, b = uniact_rows(sharded), uniact_rows(out)
-    assert a.equals(b)
+def torch_equal(x, y):
+    import torch
+
+    return bool(torch.equal(x, y))
+
+
+@pytest.mark.filterwarnings(TORCHVISION_VIDEO)
+@pytest.mark.parametrize("codec", ["h264", "av1"])
+def test_reencoding_is_an_option(tmp_path, codec):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    x, y = LeRobotDataset("a/s", root=sharded), LeRobotDataset("a/o", root=out)
-    assert x.num_episodes == y.num_episodes == 9
-    for i in (0, 100, len(x) - 1):
-        assert x[i]["task"] == y[i]["task"]
-        assert (x[i]["observation.images.main"] == y[i]["observation.images.main"]).all()
+    from abot.data.fixtures import write_libero
+    from abot.data.images import resize
+    from abot.data.plan import Reencode
+
+    root = write_libero(tmp_path / "src", episodes=3, length=10, size=48)  # PNG images
+    out = tmp_path / "out"
+    convert([Source.from_preset("libero", root)], out, reencode=Reencode(32, codec),
+            episodes_per_task=2, progress=False)  # fmt: skip
+    member = out / "datasets" / "src"
+    info = read_info(member)
+    feat = info["features"]["observation.images.main"]
+    assert feat["dtype"] == "video" and feat["shape"] == [32, 32, 3]
+    assert feat["info"]["video.codec"] == codec
+    a = LeRobotDataset("x/src", root=root)
+    b = LeRobotDataset("x/out", root=member, video_backend="pyav")
+    assert len(b) == 30
+
+    def grey_at(ds, key, i, resized):
+        img = (ds[i][key].numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8)
+        return cl.grey(resize(img[None], 32)[0] if resized else img)
+
+    # Lossy, and the fixture's random 4-pixel colour blocks are a worst case for 4:2:0 chroma,
+    # so compare grey levels: each decoded frame is its own source frame (resized), well
+    # closer to it than to the neighbours it is one pixel shifted from.
+    for i in (0, 9, 10, 29):
+        got = grey_at(b, "observation.images.main", i, False)
+        err = {j: np.abs(got - grey_at(a, "observation.images.image", j, True)).mean()
+               for j in (i - 1, i, i + 1) if 0 <= j < 30}  # fmt: skip
+        assert err[i] < 10 and all(err[i] < 0.6 * e for j, e in err.items() if j != i), err
 
 
 def test_the_template_preset_converts_its_schema(tmp_path):
@@ -390,7 +503,7 @@ def test_the_template_preset_converts_its_schema(tmp_path):
     src = read_columns(root, ["action", "observation.state"])
     a = fixed_list(src, "action")
     s = fixed_list(src, "observation.state")
-    u = fixed_list(read_columns(out, ["action"]), "action")
+    u = fixed_list(mix_columns(out, ["action"]), "action")
     r = Rotation.from_quat(s[:, 3:7])
     # scipy: the step from the state's pose to the commanded one, in the end-effector frame.
     assert np.abs(u[:, 7:10] - r.inv().apply(a[:, :3] - s[:, :3])).max() <= 1e-12
@@ -409,7 +522,11 @@ def test_the_convert_command(tmp_path, libero_root, capsys):
     assert main([*args, "--clean", "max_length_z=0.5"]) == 0
     printed = capsys.readouterr().out
     assert "libero   dropped  abnormal_length" in printed  # the override took effect
-    assert read_info(out)["total_episodes"] < 6
+    assert read_info(out / "datasets" / "libero")["total_episodes"] < 6
     assert main([*args, "--clean", "max_step=1"]) == 2
     assert "--clean 'max_step=1': expected KEY=VALUE with KEY one of" in capsys.readouterr().err
     assert main(["convert", "nope:/x", "--out", str(tmp_path / "x")]) == 2
+    assert main(["convert", "libero:/nonexistent", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "nonexistent: missing_source: /nonexistent: no such folder" in err
+    assert "ambiguous_spec" not in err

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from abot.data.lerobot_io import fixed_list, read_columns
+from abot.data.lerobot_io import fixed_list
 from abot.data.loader import RawDataset, UniActDataset, make_loader
 from abot.data.sampling import FrameIndex, FrameSampler, frame_probabilities
 from abot.data.stats import load_stats
+from abot.data.uniact import mix_columns
 from abot_core.codec import normalize
 
 H = 16
@@ -47,9 +48,7 @@ def test_raw_mode_equals_lerobot_with_delta_timestamps(libero_root, horizon):
 
 def expected_items(root, horizon, level="dataset"):
     """Unified chunks built independently from the stored columns and the stored stats."""
-    cols = read_columns(
-        root, ["action", "observation.state", "action_mask", "dataset_index", "episode_index"]
-    )
+    cols = mix_columns(root, ["action", "observation.state", "action_mask", "episode_index"])
     a = fixed_list(cols, "action")
     s = fixed_list(cols, "observation.state")
     m = fixed_list(cols, "action_mask", bool)
@@ -65,7 +64,7 @@ def expected_items(root, horizon, level="dataset"):
             "overall": stats["overall"],
             "embodiment": stats["embodiments"].get(emb[names[ds[i]]]),
         }[level]
-        last = np.flatnonzero(ep == ep[i]).max()
+        last = np.flatnonzero((ep == ep[i]) & (ds == ds[i])).max()
         steps = np.arange(i, i + horizon)
         chunk = np.zeros((horizon, 14))
         mask = np.zeros((horizon, 14), bool)

@@ -29,14 +29,19 @@ MOTION_BLUR = "motion_blur"
 ABNORMAL_LENGTH = "abnormal_length"
 ACTION_JUMP = "action_jump"
 TIMESTAMP_MISMATCH = "timestamp_mismatch"
+# Non-finite or invalid rotation values in the source's actions or states.
+INVALID_VALUES = "invalid_values"
 # Reason codes: kept but changed.
 INSTRUCTION_NORMALISED = "instruction_normalised"
 TRANSLATED = "translated"
 EXCLUDED_CAMERA = "excluded_camera"
 SUBTASK_DROPPED = "subtask_dropped"
-# A whole source is refused before anything is written (SourceError, message starting with
-# this code) when its spec or columns leave the action semantics open.
+# A whole source is refused before anything is written (SourceError naming the source and one
+# of these codes): its spec or columns leave the action semantics open; its root holds no
+# LeRobot dataset; its files cannot be read as LeRobot v3.0.
 AMBIGUOUS_SPEC = "ambiguous_spec"
+MISSING_SOURCE = "missing_source"
+UNREADABLE_SOURCE = "unreadable_source"
 
 PLACEHOLDERS = frozenset(
     "none null nan n/a na task default todo tbd test unknown placeholder instruction "

@@ -26,15 +26,23 @@ def texture(rng: np.random.Generator, size: int) -> np.ndarray:
 
 
 def _create(
-    root: Path, fps: int, features: dict[str, Any], videos: bool, file_mb: float | None = None
+    root: Path,
+    fps: int,
+    features: dict[str, Any],
+    videos: bool,
+    file_mb: float | None = None,
+    video_mb: float | None = None,
 ) -> Any:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset.create(
         repo_id=f"fixture/{root.name}", fps=fps, features=features, root=root, use_videos=videos
     )
-    if file_mb is not None:  # small data files: episodes spread over several
+    # Small files: episodes spread over several, as in real datasets.
+    if file_mb is not None:
         ds.meta.info["data_files_size_in_mb"] = file_mb
+    if video_mb is not None:
+        ds.meta.info["video_files_size_in_mb"] = video_mb
     return ds
 
 
@@ -57,17 +65,20 @@ def write_libero(
     edit: Edit | None = None,
     cameras: tuple[str, ...] = ("image", "wrist_image"),
     file_mb: float | None = None,
+    video_mb: float | None = None,
+    fps: int = 20,
 ) -> Path:
     """A LIBERO-as-converted dataset (preset ``libero``) at ``root``; returns ``root``.
     ``cameras`` selects which of its two views are written (``()`` for numbers only);
-    ``file_mb`` caps lerobot's data files so that episodes spread over several."""
+    ``file_mb`` and ``video_mb`` cap lerobot's data and video files so that episodes spread
+    over several."""
     rng = np.random.default_rng(seed)
     feats = {
         "observation.state": {"dtype": "float32", "shape": (8,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
         **{f"observation.images.{c}": _image_feature(size, videos) for c in cameras},
     }
-    ds = _create(root, 20, feats, videos, file_mb)
+    ds = _create(root, fps, feats, videos, file_mb, video_mb)
     scene = texture(rng, size)
     for ep in range(episodes):
         n = length(ep) if callable(length) else length

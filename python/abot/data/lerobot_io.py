@@ -60,6 +60,8 @@ def read_info(root: Path) -> dict[str, Any]:
             offline conversion command).
     """
     path = root / "meta" / "info.json"
+    if not root.is_dir():
+        raise DatasetFormatError(f"{root}: no such folder")
     if not path.is_file():
         raise DatasetFormatError(f"{root}: not a LeRobot dataset (no meta/info.json)")
     try:
@@ -126,8 +128,9 @@ class Episodes:
     start: np.ndarray  # (E,) int64, global frame index of the first frame
     length: np.ndarray  # (E,) int64
     data_file: list[Path]  # the parquet file holding each episode's rows
-    # Per video key: (E,) file and (E,) [from, to) seconds of each episode's segment.
+    # Per video key: each episode's file, its (chunk, file) index and [from, to) seconds.
     video_file: dict[str, list[Path]]
+    video_index: dict[str, np.ndarray]  # (E, 2) int64
     video_span: dict[str, np.ndarray]  # (E, 2)
     # Each episode's task texts (meta/episodes' optional ``tasks`` column), else None.
     tasks: list[tuple[str, ...]] | None = None
@@ -163,14 +166,15 @@ def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
             for c, f in zip(chunk, file, strict=True)
         ]
 
-    video_file, video_span = {}, {}
+    video_file, video_index, video_span = {}, {}, {}
     for key, feat in info["features"].items():
         if feat.get("dtype") == "video":
             v = f"videos/{key}/"
-            video_file[key] = path(
-                info["video_path"], col(v + "chunk_index"), col(v + "file_index"), video_key=key
-            )
-            video_span[key] = np.column_stack([col(v + "from_timestamp"), col(v + "to_timestamp")])
+            chunk, file = col(v + "chunk_index"), col(v + "file_index")
+            video_file[key] = path(info["video_path"], chunk, file, video_key=key)
+            video_index[key] = np.column_stack([chunk, file]).astype(np.int64).reshape(-1, 2)
+            span = np.column_stack([col(v + "from_timestamp"), col(v + "to_timestamp")])
+            video_span[key] = span.astype(np.float64).reshape(-1, 2)
     start = np.asarray(col("dataset_from_index"), dtype=np.int64)
     return Episodes(
         index=np.asarray(col("episode_index"), dtype=np.int64),
@@ -178,6 +182,7 @@ def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
         length=np.asarray(col("dataset_to_index"), dtype=np.int64) - start,
         data_file=path(info["data_path"], col("data/chunk_index"), col("data/file_index")),
         video_file=video_file,
+        video_index=video_index,
         video_span=video_span,
         tasks=[tuple(t or ()) for t in cols["tasks"]] if "tasks" in cols else None,
     )
@@ -188,7 +193,10 @@ class EpisodeReader:
     read once (episodes are read in order, many per file)."""
 
     def __init__(self, root: Path, info: dict[str, Any], episodes: Episodes) -> None:
+        from abot.data.video import VideoFrames
+
         self.root, self.info, self.episodes = root, info, episodes
+        self.videos = VideoFrames()
         self._path: Path | None = None
         self._columns: dict[str, pa.ChunkedArray] = {}
         self._rows: dict[int, np.ndarray] = {}  # episode index -> row positions in frame order
@@ -228,39 +236,25 @@ class EpisodeReader:
 
     def images(self, pos: int, key: str, frames: np.ndarray) -> list[np.ndarray]:
         """Frames ``frames`` (positions within the episode) of camera ``key`` as (H, W, 3)
-        uint8 arrays, from PNG bytes in the parquet rows or from the episode's video segment."""
-        if self.info["features"][key]["dtype"] == "video":
-            return self._video_frames(pos, key, frames)
-        col = self.rows(pos, [key])[key].combine_chunks()
-        data = col.field("bytes")
-        return [decode_png(data[int(i)].as_py()) for i in frames]
+        uint8 arrays, from PNG bytes in the parquet rows or from the episode's video segment.
 
-    def _video_frames(self, pos: int, key: str, frames: np.ndarray) -> list[np.ndarray]:
-        import av
+        Raises:
+            DatasetFormatError: a frame that cannot be decoded (or is missing from the video).
+        """
+        if self.info["features"][key]["dtype"] != "video":
+            col = self.rows(pos, [key])[key].combine_chunks()
+            data = col.field("bytes")
+            return [decode_png(data[int(i)].as_py()) for i in frames]
+        from abot.data.video import VideoError
 
-        fps = float(self.info["fps"])
+        stamps = fixed_list(self.rows(pos, ["timestamp"]), "timestamp")[:, 0]
         t0 = float(self.episodes.video_span[key][pos, 0])
-        want = {int(i) for i in frames}
-        last = max(want, default=-1)
-        got: dict[int, np.ndarray] = {}
-        with av.open(str(self.episodes.video_file[key][pos])) as container:
-            stream = container.streams.video[0]
-            container.seek(
-                int(t0 / stream.time_base), stream=stream, any_frame=False, backward=True
-            )
-            for frame in container.decode(stream):
-                i = round((float(frame.pts * stream.time_base) - t0) * fps)
-                if i in want and i not in got:
-                    got[i] = frame.to_ndarray(format="rgb24")
-                if i >= last:
-                    break
-        missing = sorted(want - set(got))
-        if missing:
+        try:
+            return self.videos.frames(self.episodes.video_file[key][pos], t0 + stamps[frames])
+        except VideoError as e:
             raise DatasetFormatError(
-                f"{self.episodes.video_file[key][pos]}: no video frame for episode "
-                f"{self.episodes.index[pos]} frame {missing[0]} of {key}"
-            )
-        return [got[int(i)] for i in frames]
+                f"episode {self.episodes.index[pos]} of {key}: {e}"
+            ) from e
 
 
 def decode_png(data: bytes) -> np.ndarray:

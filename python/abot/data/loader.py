@@ -1,15 +1,20 @@
-"""Chunked loading of UniACT datasets (and of raw LeRobot sources, for checking).
+"""Chunked loading of UniACT mixes (and of raw LeRobot sources, for checking).
 
-Every column is read once with pyarrow into memory; an item is then a few array gathers, and a
-batch (:meth:`UniActDataset.get_batch`) is the same gathers vectorised. Images stay PNG bytes
-until an item asks for them. :func:`make_loader` hands whole batches of indices to the workers
-and sends numpy arrays back (pickled by value: ten times cheaper than torch's shared-memory
-tensors for batches this small), turning them into tensors in the main process.
+Every numeric column of every member is read once with pyarrow into memory; an item is then a
+few array gathers, and a batch (:meth:`UniActDataset.get_batch`) is the same gathers
+vectorised. Images stay encoded until a batch asks for them: PNG bytes are decoded, video
+frames decoded from the members' mp4 files with decoders kept open per process, a batch's
+frames grouped by file and taken in time order (:class:`abot.data.video.VideoFrames`), then
+resized to ``image_size``. :func:`make_loader` hands whole batches of indices to the workers,
+so all of that happens there, and sends numpy arrays back (pickled by value: ten times cheaper
+than torch's shared-memory tensors for batches this small), turning them into tensors in the
+main process.
 
 Items of :class:`UniActDataset` (batches add a leading B):
 
-    observation.images.<cam>  (3, H, W) uint8, per camera of the dataset
-    camera_mask               (C,) bool, which views are real (missing ones are black)
+    observation.images.<cam>  (3, S, S) uint8, per camera of the mix (black where a dataset
+                              lacks the camera)
+    camera_mask               (C,) bool, which views are real
     instruction               str, the episode's task; subtask: str ("" where none)
     observation.state         (14,) float32, normalised
     action                    (H, 14) float32, normalised unified actions
@@ -30,9 +35,18 @@ import pyarrow as pa
 import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, SequentialSampler
 
-from abot.data import convert as names
-from abot.data.lerobot_io import decode_png, fixed_list, read_columns, read_info, read_tasks
+from abot.data import uniact as names
+from abot.data.images import resize
+from abot.data.lerobot_io import (
+    decode_png,
+    fixed_list,
+    read_columns,
+    read_episodes,
+    read_info,
+    read_tasks,
+)
 from abot.data.stats import load_stats
+from abot.data.video import VideoFrames
 from abot_core.codec import normalize
 
 Mode = Literal["min_max", "quantile", "mean_std"]
@@ -64,24 +78,75 @@ class _Images:
     def get(self, i: int) -> np.ndarray:
         return decode_png(self.data[i].as_py())
 
+    def frames(self, idx: np.ndarray) -> list[np.ndarray]:
+        return [self.get(int(i)) for i in idx]
+
     def batch(self, idx: np.ndarray) -> np.ndarray:
-        return np.stack([self.get(int(i)) for i in idx]).transpose(0, 3, 1, 2)  # (B, 3, H, W)
+        return np.stack(self.frames(idx)).transpose(0, 3, 1, 2)  # (B, 3, H, W)
+
+
+class _Video:
+    """One video camera of one member: each frame's file and time in it."""
+
+    def __init__(self, key: str, episodes: Any, episode: np.ndarray, timestamp: np.ndarray,
+                 decoder: VideoFrames) -> None:  # fmt: skip
+        files = episodes.video_file[key]  # per member episode
+        self.paths = sorted(set(files))
+        ids = {f: i for i, f in enumerate(self.paths)}
+        self.file = np.array([ids[f] for f in files], dtype=np.int64)[episode]  # (N,)
+        self.time = episodes.video_span[key][episode, 0] + timestamp  # (N,) seconds in its file
+        self.decoder = decoder
+
+    def frames(self, idx: np.ndarray) -> list[np.ndarray]:
+        out: list[np.ndarray] = [np.empty(0)] * len(idx)
+        files = self.file[idx]
+        for f in np.unique(files):
+            at = np.flatnonzero(files == f)
+            for i, img in zip(at, self.decoder.frames(self.paths[f], self.time[idx[at]]),
+                              strict=True):  # fmt: skip
+                out[i] = img
+        return out
+
+
+class _Camera:
+    """One UniACT camera across the mix: per dataset its frames (or None: the dataset lacks
+    it), served at ``size`` x ``size`` (None: as stored, which must then agree)."""
+
+    def __init__(self, sources: list[Any], shapes: list[tuple[int, int] | None],
+                 size: int | None) -> None:  # fmt: skip
+        self.sources, self.size = sources, size
+        known = {s for s in shapes if s is not None}
+        self.shape = (size, size) if size else (known.pop() if known else (0, 0))
+
+    def batch(self, dataset: np.ndarray, local: np.ndarray) -> np.ndarray:
+        h, w = self.shape
+        out = np.zeros((len(local), h, w, 3), dtype=np.uint8)
+        for d in np.unique(dataset):
+            source = self.sources[int(d)]
+            if source is None:
+                continue
+            at = np.flatnonzero(dataset == d)
+            frames = np.stack(source.frames(local[at]))
+            out[at] = resize(frames, self.size) if self.size else frames
+        return out.transpose(0, 3, 1, 2)  # (B, 3, H, W)
 
 
 class UniActDataset(Dataset):
-    """A UniACT dataset written by :func:`abot.data.convert.convert`, as chunked items.
+    """A UniACT mix written by :func:`abot.data.convert.convert`, as chunked items.
 
     Args:
-        root: the dataset folder.
+        root: the mix's folder.
         horizon: H, the number of future actions per item.
         mode: normalisation ("min_max" default, "quantile", "mean_std").
         level: which statistics normalise a frame: its dataset's (default), its embodiment's,
             or the overall ones.
-        cameras: camera names to return (default all; ``()`` for numbers only).
+        cameras: camera names to return (default all of the mix's; ``()`` for numbers only).
         clip: clip quantile-normalised values to [-1, 1].
         native_state: also return each frame's source state vector as it was recorded
             (``observation.native_state``, zero-padded to the widest source, not normalised):
             the privileged state of simulated sources, e.g. MetaWorld's object poses.
+        image_size: serve every camera resized to this square size (default: as stored, which
+            needs every dataset's frames of a camera to have one shape).
     """
 
     def __init__(
@@ -93,76 +158,116 @@ class UniActDataset(Dataset):
         cameras: Sequence[str] | None = None,
         clip: bool = False,
         native_state: bool = False,
+        image_size: int | None = None,
     ) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
+        if image_size is not None and image_size < 1:
+            raise ValueError(f"image_size must be >= 1, got {image_size}")
+        if mode not in ("min_max", "quantile", "mean_std"):
+            raise ValueError(f"mode must be min_max, quantile or mean_std, got {mode!r}")
+        if level not in ("dataset", "embodiment", "overall"):
+            raise ValueError(f"level must be dataset, embodiment or overall, got {level!r}")
         self.root = Path(root)
         self.horizon = horizon
-        info = read_info(self.root)
-        meta_path = self.root / names.META_SOURCES
-        if not meta_path.is_file():
-            raise FileNotFoundError(f"{self.root}: no {names.META_SOURCES}; not a UniACT dataset")
-        import json
-
-        self.meta = json.loads(meta_path.read_text())
+        self.meta = names.read_mix(self.root)
         all_cams = list(self.meta["cameras"])
         self.cameras = all_cams if cameras is None else list(cameras)
         unknown = set(self.cameras) - set(all_cams)
         if unknown:
             raise ValueError(f"cameras {sorted(unknown)} not in the dataset; it has {all_cams}")
-        self.fps = float(info["fps"])
-        img_cols = [names.IMAGE_PREFIX + c for c in self.cameras]
-        if native_state and names.NATIVE_STATE not in info["features"]:
-            raise ValueError(
-                f"native_state: {self.root} has no {names.NATIVE_STATE} column (converted by an "
-                "older abot); convert the sources again"
-            )
-        native_cols = [names.NATIVE_STATE] if native_state else []
-        table = read_columns(
-            self.root,
-            [
-                names.ACTION,
-                names.STATE,
-                names.ACTION_MASK,
-                names.CAMERA_MASK,
-                names.DATASET_INDEX,
-                names.EMBODIMENT_INDEX,
-                names.SUBTASK_INDEX,
-                "episode_index",
-                "task_index",
-                *native_cols,
-                *img_cols,
-            ],
-        )
-        self.native = fixed_list(table, names.NATIVE_STATE, np.float32) if native_state else None
-        if self.native is not None and not np.isfinite(self.native).all():
-            row, dim = np.argwhere(~np.isfinite(self.native))[0]
-            raise ValueError(
-                f"native_state: frame {row}, dim {dim} of {names.NATIVE_STATE} is "
-                f"{self.native[row, dim]}; the source state holds non-finite values (only the "
-                "dims the spec maps are checked at conversion)"
-            )
-        action = fixed_list(table, names.ACTION)  # (N, 14)
-        state = fixed_list(table, names.STATE)
-        self.mask = fixed_list(table, names.ACTION_MASK, bool)
-        self.camera_mask = fixed_list(table, names.CAMERA_MASK, bool)
-        cam_pos = [all_cams.index(c) for c in self.cameras]
-        self.camera_mask = self.camera_mask[:, cam_pos] if all_cams else self.camera_mask[:, :0]
-        self.dataset = fixed_list(table, names.DATASET_INDEX, np.int64)[:, 0]
-        self.embodiment = fixed_list(table, names.EMBODIMENT_INDEX, np.int64)[:, 0]
-        self.subtask = fixed_list(table, names.SUBTASK_INDEX, np.int64)[:, 0]
-        self.task = fixed_list(table, "task_index", np.int64)[:, 0]
-        self.episode = fixed_list(table, "episode_index", np.int64)[:, 0]
+        entries = self.meta["datasets"]
+        embodiments = list(self.meta["embodiments"])
+        self.decoder = VideoFrames(max_open=64)
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in (
+            "action", "state", "mask", "subtask", "task", "episode", "native")}  # fmt: skip
+        self.tasks: dict[int, str] = {}
+        per_camera: dict[str, list[Any]] = {c: [] for c in self.cameras}
+        shapes: dict[str, list[tuple[int, int] | None]] = {c: [] for c in self.cameras}
+        sizes = []
+        episodes = 0
+        for d, entry in enumerate(entries):
+            member = self.root / entry["path"]
+            info = read_info(member)
+            local = {name: key for key, name in entry["cameras"].items()}
+            png = [c for c in self.cameras if c in local
+                   and info["features"][names.IMAGE_PREFIX + c]["dtype"] == "image"]  # fmt: skip
+            table = read_columns(member, [
+                names.ACTION, names.STATE, names.ACTION_MASK, names.SUBTASK_INDEX,
+                "episode_index", "task_index", "timestamp",
+                *([names.NATIVE_STATE] if native_state else []),
+                *(names.IMAGE_PREFIX + c for c in png),
+            ])  # fmt: skip
+            episode = fixed_list(table, "episode_index", np.int64)[:, 0]
+            tasks = read_tasks(member)
+            offset = len(self.tasks)
+            self.tasks.update({offset + i: t for i, t in tasks.items()})
+            parts["action"].append(fixed_list(table, names.ACTION))
+            parts["state"].append(fixed_list(table, names.STATE))
+            parts["mask"].append(fixed_list(table, names.ACTION_MASK, bool))
+            parts["subtask"].append(fixed_list(table, names.SUBTASK_INDEX, np.int64)[:, 0])
+            parts["task"].append(fixed_list(table, "task_index", np.int64)[:, 0] + offset)
+            parts["episode"].append(episode + episodes)
+            if native_state:
+                parts["native"].append(fixed_list(table, names.NATIVE_STATE, np.float32))
+            episodes += int(episode.max()) + 1 if len(episode) else 0
+            sizes.append((len(episode), embodiments.index(entry["embodiment"])))
+            videos = None
+            for c in self.cameras:
+                feat = info["features"].get(names.IMAGE_PREFIX + c)
+                if c not in local or feat is None:
+                    per_camera[c].append(None)
+                    shapes[c].append(None)
+                    continue
+                shapes[c].append(tuple(feat["shape"][:2]))
+                if feat["dtype"] == "image":
+                    per_camera[c].append(_Images(table[names.IMAGE_PREFIX + c]))
+                else:
+                    videos = videos or read_episodes(member, info)
+                    stamps = fixed_list(table, "timestamp")[:, 0]
+                    per_camera[c].append(
+                        _Video(names.IMAGE_PREFIX + c, videos, episode, stamps, self.decoder)
+                    )
+        for c in self.cameras:
+            known = {s for s in shapes[c] if s is not None}
+            if image_size is None and len(known) > 1:
+                raise ValueError(
+                    f"camera {c!r} is stored at different sizes across the mix's datasets "
+                    f"({sorted(known)}); give image_size to serve them at one size"
+                )
+        self.image_size = image_size
+        self.images = {c: _Camera(per_camera[c], shapes[c], image_size) for c in self.cameras}
+        action = np.concatenate(parts["action"])
+        state = np.concatenate(parts["state"])
+        self.mask = np.concatenate(parts["mask"])
+        self.subtask = np.concatenate(parts["subtask"])
+        self.task = np.concatenate(parts["task"])
+        self.episode = np.concatenate(parts["episode"])
+        self.dataset = np.repeat(np.arange(len(sizes)), [n for n, _ in sizes])
+        self.embodiment = np.repeat([e for _, e in sizes], [n for n, _ in sizes]).astype(np.int64)
+        self.local = np.concatenate([np.arange(n) for n, _ in sizes]).astype(np.int64)
+        present = np.array([[per_camera[c][d] is not None for c in self.cameras]
+                            for d in range(len(sizes))], dtype=bool).reshape(len(sizes), -1)  # fmt: skip
+        self.camera_mask = present[self.dataset]
+        self.native: np.ndarray | None = None
+        if native_state:
+            width = max(x.shape[1] for x in parts["native"])
+            self.native = np.zeros((len(self.episode), width), dtype=np.float32)
+            row = 0
+            for x in parts["native"]:
+                self.native[row : row + len(x), : x.shape[1]] = x
+                row += len(x)
+            if not np.isfinite(self.native).all():
+                r, dim = np.argwhere(~np.isfinite(self.native))[0]
+                raise ValueError(
+                    f"native_state: frame {r}, dim {dim} of {names.NATIVE_STATE} is "
+                    f"{self.native[r, dim]}; the source state holds non-finite values (only "
+                    "the dims the spec maps are checked at conversion)"
+                )
         self.start, self.stop = _episode_ends(self.episode)
-        self.tasks = read_tasks(self.root)
         self.subtasks = list(self.meta["subtasks"])
-        self.images = {
-            c: _Images(table[col]) for c, col in zip(self.cameras, img_cols, strict=True)
-        }
 
         stats = load_stats(self.root)
-        ds_names = [d["name"] for d in self.meta["datasets"]]
-        embodiments = list(self.meta["embodiments"])
         # Held-gripper pad rows: zero motion, the gripper of the episode's last action.
         pad = np.zeros_like(action)
         last = self.stop - 1
@@ -172,19 +277,16 @@ class UniActDataset(Dataset):
         self.pad = np.zeros(action.shape, dtype=np.float32)
         self.mode, self.level = mode, level
         self.groups: dict[int, dict[str, Any]] = {}  # dataset id -> the statistics it uses
-        for d in np.unique(self.dataset):
+        for d, entry in enumerate(entries):
             rows = self.dataset == d
-            name = ds_names[int(d)]
             if level == "dataset":
-                group = stats["datasets"][name]
+                group = stats["datasets"][entry["name"]]
             elif level == "embodiment":
-                group = stats["embodiments"][embodiments[int(self.embodiment[rows][0])]]
-            elif level == "overall":
-                group = stats["overall"]
+                group = stats["embodiments"][entry["embodiment"]]
             else:
-                raise ValueError(f"level must be dataset, embodiment or overall, got {level!r}")
+                group = stats["overall"]
             m = self.mask[rows][0]
-            self.groups[int(d)] = group
+            self.groups[d] = group
             for src, dst in ((action, self.action), (pad, self.pad)):
                 dst[rows] = normalize(src[rows], group["action"], mode=mode, mask=m, clip=clip)
             self.state[rows] = normalize(
@@ -232,7 +334,7 @@ class UniActDataset(Dataset):
         if self.native is not None:
             batch[names.NATIVE_STATE] = self.native[idx]
         for cam, images in self.images.items():
-            batch[names.IMAGE_PREFIX + cam] = images.batch(idx)
+            batch[names.IMAGE_PREFIX + cam] = images.batch(self.dataset[idx], self.local[idx])
         return batch
 
     def __getitem__(self, i: int) -> dict[str, Any]:

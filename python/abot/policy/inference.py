@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from abot.data.images import resize
 from abot.data.stats import load_stats_file
 from abot.policy.model import AMLPolicy, PolicyConfig
 from abot_core import codec
@@ -138,18 +139,12 @@ class TrainedPolicy:
             key = self.camera_map[cam]
             if key not in images:
                 raise ValueError(f"observation['images'] has no {key!r} (camera {cam!r})")
-            img = torch.from_numpy(np.ascontiguousarray(images[key])).permute(2, 0, 1)[None]
-            size = self.cfg.image_size
-            if size and img.shape[-2:] != (size, size):
-                img = (
-                    torch.nn.functional.interpolate(
-                        img.float(), size=(size, size), mode="bilinear", antialias=True
-                    )
-                    .round()
-                    .clamp(0, 255)
-                    .to(torch.uint8)
-                )
-            batch["observation.images." + cam] = img
+            img = np.asarray(images[key], dtype=np.uint8)[None]
+            if self.cfg.image_size:  # as the loader resizes in training
+                img = resize(img, self.cfg.image_size)
+            batch["observation.images." + cam] = torch.from_numpy(
+                np.ascontiguousarray(img.transpose(0, 3, 1, 2))
+            )
         return batch
 
     def predict_unified(self, observation: dict[str, Any]) -> np.ndarray:

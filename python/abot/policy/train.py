@@ -54,6 +54,7 @@ class TrainConfig:
     head: str = "flow"
     features: str = "embedded"
     cameras: tuple[str, ...] | None = None  # default: all of the dataset's
+    image_size: int = 0  # square size the loader resizes every camera to (0: as stored)
     state_token: bool = False
     native_state: bool = False  # a token of the source's own (privileged) state vector
     vlm_layer: str = "last"
@@ -212,7 +213,7 @@ class Data:
         self.ds = UniActDataset(
             cfg.data, horizon=cfg.horizon, mode=cfg.norm,  # type: ignore[arg-type]
             cameras=None if cfg.cameras is None else list(cfg.cameras),
-            native_state=cfg.native_state,
+            native_state=cfg.native_state, image_size=cfg.image_size or None,
         )  # fmt: skip
         index = FrameIndex.from_dataset(self.ds)
         rule = _split_rule(cfg.val_split)
@@ -228,9 +229,13 @@ class Data:
         self.val_frames = frames[take] if len(frames) else frames
         self.cameras = tuple(self.ds.cameras)
         first = self.ds.get_batch([0])
-        self.image_size = max(
-            (first["observation.images." + c].shape[-1] for c in self.cameras), default=0
-        )
+        shapes = {first["observation.images." + c].shape[-2:] for c in self.cameras}
+        if any(h != w for h, w in shapes):
+            raise ValueError(
+                f"cameras {list(self.cameras)} are stored at {sorted(shapes)}; the policy takes "
+                "square images: set image_size"
+            )
+        self.image_size = max((w for _, w in shapes), default=0)
         self.vocabulary = tuple(vocabulary(list(self.ds.tasks.values())))
 
 

@@ -1,0 +1,189 @@
+"""The last step of a conversion: the tasks' parts become the UniACT mix.
+
+One pass over the parts in source and episode order numbers the kept episodes, writes each
+member's data files and meta (:class:`abot.data.uniact.MemberWriter`), links or copies the
+source videos that kept episodes use (or moves the re-encoded ones into place), and fills the
+statistics — per episode, so the result does not depend on how the work was cut into tasks —
+and the cleaning report.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from abot.data import uniact as u
+from abot.data.cleaning import Report
+from abot.data.lerobot_io import fixed_list
+from abot.data.plan import Plan, SourcePlan
+from abot.data.stage import part_paths, video_part
+from abot.data.stats import QUANTILES, GroupStats
+from abot.data.video import stream_info
+from abot_core.codec import NormStats
+
+
+class IncompleteError(RuntimeError):
+    """Finalising before every task has written its record."""
+
+
+def finalize(plan: Plan, work: Path, out: Path, copy_videos: bool = False) -> tuple[Report, int]:
+    """Writes the mix into ``out`` (replaced if it exists) from the parts in ``work``; returns
+    the report and the number of frames kept.
+
+    Raises:
+        IncompleteError: a task has not finished.
+    """
+    missing = [r for r in range(len(plan.tasks)) if not part_paths(work, r)[1].is_file()]
+    if missing:
+        raise IncompleteError(
+            f"{len(missing)} of {len(plan.tasks)} conversion tasks have not finished "
+            f"(first: task {missing[0]}); run the conversion again to do them"
+        )
+    if out.exists():
+        shutil.rmtree(out)
+    (out / "meta").mkdir(parents=True)
+    report, stats = Report(), GroupStats()
+    datasets, frames = [], 0
+    for p in plan.sources:
+        n = _member(plan, p, work, out, report, stats, copy_videos)
+        frames += n
+        if n:
+            datasets.append(_entry(p, len(datasets)))
+    if datasets:
+        cameras = sorted({c for d in datasets for c in d["cameras"].values()})
+        meta = {
+            "format": u.FORMAT,
+            "datasets": datasets,
+            "embodiments": sorted({d["embodiment"] for d in datasets}),
+            "cameras": cameras,
+            "subtasks": list(plan.subtasks),
+            "cleaning": asdict(plan.cfg),
+        }
+        (out / u.META_SOURCES).write_text(json.dumps(meta, indent=1))
+        stats.save(out / u.META_STATS)
+    report.save(out / u.META_REPORT)
+    return report, frames
+
+
+def _entry(p: SourcePlan, index: int) -> dict[str, Any]:
+    s = p.source
+    return {
+        "index": index,
+        "name": s.name,
+        "path": f"{u.DATASETS}/{s.name}",
+        "embodiment": s.embodiment,
+        "root": str(s.root),
+        "fps": p.fps,
+        "spec": s.spec.to_dict(),
+        "cameras": dict(s.cameras),
+        "exclude_cameras": list(s.exclude_cameras),
+    }
+
+
+def _member(
+    plan: Plan,
+    p: SourcePlan,
+    work: Path,
+    out: Path,
+    report: Report,
+    stats: GroupStats,
+    copy_videos: bool,
+) -> int:
+    """Writes source ``p``'s member; returns its frames (0: nothing kept, nothing written)."""
+    s = p.source
+    root = out / u.DATASETS / s.name
+    ranks = [r for r, (i, _, _) in enumerate(plan.tasks) if i == p.index]
+    records = [json.loads(part_paths(work, r)[1].read_text())["episodes"] for r in ranks]
+    for rec in (e for episodes in records for e in episodes):
+        report.add(s.name, rec["episode"], rec["frames"], rec["dropped"], rec["refined"],
+                   rec["details"])  # fmt: skip
+    if not any(e["kept"] for episodes in records for e in episodes):
+        return 0
+    features = u.member_features(
+        s.spec.state_dim, {c.name: _feature(plan, c, work, ranks) for c in p.cameras}
+    )
+    writer = u.MemberWriter(root, features, p.info["fps"], p.info.get("robot_type"))
+    # lerobot's stats.json: every dim of every frame (abot's own statistics leave out masks).
+    plain = {k: NormStats(14, QUANTILES) for k in (u.ACTION, u.STATE)}
+    mask = np.asarray(s.spec.mask, dtype=bool)
+    linked: set[tuple[str, int, int]] = set()
+    files = 0  # re-encoded files written per camera so far
+    for rank, episodes in zip(ranks, records, strict=True):
+        kept = [e for e in episodes if e["kept"]]
+        if not kept:
+            continue
+        with pa.memory_map(str(part_paths(work, rank)[0])) as source:
+            table = pa.ipc.open_file(source).read_all()
+        action, state = fixed_list(table, u.ACTION), fixed_list(table, u.STATE)
+        meta = []
+        row = 0
+        for e in kept:
+            a, st = action[row : row + e["frames"]], state[row : row + e["frames"]]
+            row += e["frames"]
+            stats.add(s.name, s.embodiment, a, st, mask)
+            plain[u.ACTION].update(a)
+            plain[u.STATE].update(st)
+            m: dict[str, Any] = {"tasks": e["tasks"]}
+            for cam in p.cameras:
+                key = f"videos/{u.IMAGE_PREFIX}{cam.name}/"
+                span = e["videos"].get(cam.name)
+                if span is None:
+                    continue
+                if plan.reencode is not None:
+                    chunk, file = divmod(files, u.CHUNKS_SIZE)
+                    start, end = span
+                else:
+                    chunk, file, start, end = span
+                    linked.add((cam.key, chunk, file))
+                m |= {key + "chunk_index": chunk, key + "file_index": file,
+                      key + "from_timestamp": start, key + "to_timestamp": end}  # fmt: skip
+            meta.append(m)
+        writer.add(table, [e["frames"] for e in kept], meta)
+        if plan.reencode is not None:
+            chunk, file = divmod(files, u.CHUNKS_SIZE)
+            for cam in p.cameras:
+                dst = root / u.VIDEO_PATH.format(
+                    video_key=u.IMAGE_PREFIX + cam.name, chunk_index=chunk, file_index=file
+                )
+                _link(video_part(work, rank, cam.name), dst, copy=False)
+            files += 1
+    names = {c.key: c.name for c in p.cameras}
+    for key, chunk, file in sorted(linked):
+        src = s.root / p.info["video_path"].format(
+            video_key=key, chunk_index=chunk, file_index=file
+        )
+        dst = root / u.VIDEO_PATH.format(
+            video_key=u.IMAGE_PREFIX + names[key], chunk_index=chunk, file_index=file
+        )
+        _link(src, dst, copy_videos)
+    writer.close(list(p.member_tasks), {k: v.to_dict() for k, v in plain.items()})
+    return writer.frames
+
+
+def _feature(plan: Plan, cam: Any, work: Path, ranks: list[int]) -> dict[str, Any]:
+    """The member's feature entry of a camera: the source's, or the re-encoded stream's."""
+    if plan.reencode is None:
+        return dict(cam.feature)
+    done = next(v for r in ranks if (v := video_part(work, r, cam.name)).is_file())
+    size = plan.reencode.size
+    return {"dtype": "video", "shape": [size, size, 3], "names": ["height", "width", "channel"],
+            "info": stream_info(done)}  # fmt: skip
+
+
+def _link(src: Path, dst: Path, copy: bool) -> None:
+    """``dst`` as a hard link to ``src`` (a copy across file systems, or when asked)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if not copy:
+        try:
+            os.link(src, dst)
+            return
+        except OSError:
+            pass
+    shutil.copyfile(src, dst)

@@ -1,0 +1,175 @@
+"""Video frames: decoding at timestamps through decoders kept open, and re-encoding.
+
+Decoding follows lerobot's rule for which frame a timestamp means (the frame whose time is
+within ``TOLERANCE_S`` of it), so the frames served here are the frames lerobot serves. A
+:class:`VideoFrames` keeps up to ``max_open`` files open per process (a forked worker opens its
+own) and decodes the timestamps of one file in time order, seeking only when the next one is
+further ahead than the file's keyframe spacing.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# lerobot's default `tolerance_s`: a frame belongs to a timestamp within a tenth of a millisecond.
+TOLERANCE_S = 1e-4
+# The re-encoding settings lerobot's writer uses (GOP 2 keeps random access to ~1 extra decode).
+CODECS = {"av1": "libsvtav1", "h264": "libx264"}
+GOP = 2
+CRF = 30
+
+
+class VideoError(ValueError):
+    """A video file that cannot be read or lacks a requested frame (the message says which)."""
+
+
+@dataclass
+class _Open:
+    container: Any
+    stream: Any
+    keyframe_gap: int  # the largest distance between keyframes seen, in frames
+
+
+class VideoFrames:
+    """Frames of video files at timestamps (seconds), as (H, W, 3) uint8 RGB arrays.
+
+    Args:
+        max_open: files kept open at once (least recently used closed first).
+        threads: decoder threads per file (1 suits one process per core; 0 lets FFmpeg choose).
+    """
+
+    def __init__(self, max_open: int = 32, threads: int = 1) -> None:
+        self.max_open, self.threads = max_open, threads
+        self._open: OrderedDict[Path, _Open] = OrderedDict()
+        self._pid = os.getpid()
+
+    def _get(self, path: Path) -> _Open:
+        if self._pid != os.getpid():  # a forked child never shares its parent's decoders
+            self._open, self._pid = OrderedDict(), os.getpid()
+        entry = self._open.get(path)
+        if entry is not None:
+            self._open.move_to_end(path)
+            return entry
+        import av
+
+        try:
+            container = av.open(str(path))
+            stream = container.streams.video[0]
+        except (OSError, av.FFmpegError, IndexError) as e:
+            raise VideoError(f"{path}: not a readable video ({e})") from e
+        stream.codec_context.thread_count = self.threads
+        entry = self._open[path] = _Open(container, stream, keyframe_gap=1)
+        while len(self._open) > self.max_open:
+            self._open.popitem(last=False)[1].container.close()
+        return entry
+
+    def close(self) -> None:
+        """Closes every open file."""
+        for entry in self._open.values():
+            entry.container.close()
+        self._open.clear()
+
+    def frames(self, path: str | Path, timestamps: Sequence[float]) -> list[np.ndarray]:
+        """The frames of ``path`` at ``timestamps`` (any order, repeats allowed).
+
+        Raises:
+            VideoError: an unreadable file, or no frame within ``TOLERANCE_S`` of a timestamp.
+        """
+        path = Path(path)
+        entry = self._get(path)
+        stream = entry.stream
+        fps = float(stream.average_rate or stream.base_rate or 1)
+        want = np.asarray(timestamps, dtype=np.float64)
+        got: dict[float, np.ndarray] = {}
+        decoder: Iterator[Any] | None = None
+        pos = -np.inf  # time of the last decoded frame
+        since_key = 0
+        for t in np.unique(want):
+            if decoder is None or t < pos - TOLERANCE_S or (t - pos) * fps > entry.keyframe_gap:
+                try:
+                    entry.container.seek(
+                        max(int(t / stream.time_base), 0), stream=stream, backward=True
+                    )
+                except Exception as e:  # av raises its own errors from FFmpeg
+                    raise VideoError(f"{path}: cannot seek to {t:.4f} s ({e})") from e
+                decoder, pos = entry.container.decode(stream), -np.inf
+            frame = None
+            while pos < t - TOLERANCE_S:
+                frame = next(decoder, None)
+                if frame is None:
+                    break
+                pos = float(frame.time)
+                since_key = 0 if frame.key_frame else since_key + 1
+                entry.keyframe_gap = max(entry.keyframe_gap, since_key + 1)
+            if frame is None or abs(pos - t) > TOLERANCE_S:
+                decoder = None
+                raise VideoError(
+                    f"{path}: no frame within {TOLERANCE_S} s of {t:.4f} s "
+                    f"(nearest decoded: {pos:.4f} s)"
+                )
+            got[float(t)] = frame.to_ndarray(format="rgb24")
+        return [got[float(t)] for t in want]
+
+
+def stream_info(path: str | Path) -> dict[str, Any]:
+    """lerobot's ``info`` entry of a video feature (codec, size, pixel format, fps)."""
+    import av
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        return {
+            "video.height": s.height,
+            "video.width": s.width,
+            "video.codec": s.codec_context.codec.canonical_name,
+            "video.pix_fmt": s.pix_fmt,
+            "video.is_depth_map": False,
+            "video.fps": int(s.base_rate),
+            "video.channels": 3,
+            "has_audio": bool(c.streams.audio),
+        }
+
+
+class VideoWriter:
+    """Appends (H, W, 3) uint8 frames to a new mp4 at ``fps``, with lerobot's settings
+    (yuv420p, GOP 2, CRF 30; libsvtav1 preset 12). Frame k is at k / fps seconds."""
+
+    def __init__(self, path: str | Path, fps: float, size: int, codec: str = "av1") -> None:
+        import av
+
+        if codec not in CODECS:
+            raise ValueError(f"codec must be one of {sorted(CODECS)}, got {codec!r}")
+        name = CODECS[codec]
+        options = {"g": str(GOP), "crf": str(CRF)}
+        if name == "libsvtav1":
+            options["preset"] = "12"
+        self.path, self.size, self.frames = Path(path), size, 0
+        self._c = av.open(str(path), "w")
+        from fractions import Fraction
+
+        self._s = self._c.add_stream(name, rate=Fraction(fps).limit_denominator(1001))
+        self._s.width = self._s.height = size
+        self._s.pix_fmt = "yuv420p"
+        self._s.options = options
+
+    def add(self, frames: np.ndarray) -> None:
+        """Appends frames (N, size, size, 3) uint8."""
+        import av
+
+        for f in frames:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+            for packet in self._s.encode(frame):
+                self._c.mux(packet)
+            self.frames += 1
+
+    def close(self) -> None:
+        """Flushes the encoder and closes the file."""
+        for packet in self._s.encode():
+            self._c.mux(packet)
+        self._c.close()
