@@ -29,13 +29,13 @@ def test_native_state_is_the_recorded_observation(mw_uniact):
     assert plain.native_dim == 0 and "observation.native_state" not in plain.get_batch([0])
 
 
-def test_older_dataset_without_the_column_is_a_clear_error(mw_uniact, tmp_path):
+def test_a_dataset_of_an_older_format_is_a_clear_error(mw_uniact, tmp_path):
     old = tmp_path / "old"
     shutil.copytree(mw_uniact, old)
-    info = json.loads((old / "meta/info.json").read_text())
-    del info["features"]["observation.native_state"]
-    (old / "meta/info.json").write_text(json.dumps(info))
-    with pytest.raises(ValueError, match="native_state: .* no observation.native_state column"):
+    meta = json.loads((old / "meta/abot_sources.json").read_text())
+    meta["format"] = "uniact-1"  # one LeRobot dataset for the whole mix, before members
+    (old / "meta/abot_sources.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="format 'uniact-1', .* convert the sources again"):
         UniActDataset(old, native_state=True)
 
 
@@ -80,7 +80,7 @@ def test_non_finite_native_state_is_a_clear_error(mw_uniact, tmp_path):
 
     bad = tmp_path / "bad"
     shutil.copytree(mw_uniact, bad)
-    path = next((bad / "data").rglob("*.parquet"))
+    path = next((bad / "datasets" / "raw" / "data").rglob("*.parquet"))
     table = pq.read_table(path)
     rows = table["observation.native_state"].to_pylist()
     rows[3][5] = float("nan")

@@ -10,6 +10,7 @@ import pytest
 from abot.data.convert import convert
 from abot.data.lerobot_io import fixed_list, read_columns, read_info
 from abot.data.source import Source
+from abot.data.uniact import mix_columns
 from abot.sim import evaluate as ev
 from abot.sim.record import META_SIM, record
 from abot.sim.suites import EVAL, RECORD, episode_seed, get_suite
@@ -69,7 +70,7 @@ def test_metaworld_recording_is_a_lerobot_dataset_that_converts(metaworld_rec, t
         [Source.from_preset("metaworld", metaworld_rec)], out, workers=1, progress=False
     )
     assert report.to_dict()["datasets"]["rec"]["kept"] == 4
-    u = fixed_list(read_columns(out, ["action"]), "action")
+    u = fixed_list(mix_columns(out, ["action"]), "action")
     a = fixed_list(read_columns(metaworld_rec, ["action"]), "action")
     # Base-frame position deltas under a fixed orientation R = rotvec (0, pi/2, 0): R^T 0.01 a.
     from scipy.spatial.transform import Rotation
@@ -102,7 +103,7 @@ def test_aloha_recording_converts_with_its_preset(aloha_rec, tmp_path):
     convert([Source.from_preset("aloha_ee", aloha_rec)], out, workers=1, progress=False)
     a = fixed_list(read_columns(aloha_rec, ["action"]), "action")
     s = fixed_list(read_columns(aloha_rec, ["observation.state"]), "observation.state")
-    u = fixed_list(read_columns(out, ["action"]), "action")
+    u = fixed_list(mix_columns(out, ["action"]), "action")
     from scipy.spatial.transform import Rotation
 
     for o, k in ((0, 0), (8, 7)):  # left, right: absolute targets -> ee-frame steps (scipy)
