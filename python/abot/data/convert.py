@@ -100,6 +100,8 @@ def convert(
 
         engine.save_plan(partial, plan)
         if slurm is not None:
+            # The final job takes the lock itself, whenever Slurm runs it.
+            lock.close()
             logs = out.with_name(out.name + ".slurm")
             job = engine.submit_slurm(partial, out, len(plan.tasks), slurm, copy_videos, logs)
             if progress:
