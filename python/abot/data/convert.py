@@ -27,8 +27,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
-from abot.data.cleaning import CleaningConfig, Report, Translate
-from abot.data.plan import EPISODES_PER_TASK, Plan, Reencode, fingerprint, make_plan
+from abot.data.cleaning import CleaningConfig, InstructionVerdict, Report, Translate
+from abot.data.plan import (
+    EPISODES_PER_TASK,
+    Plan,
+    Reencode,
+    check_instructions,
+    fingerprint,
+    make_plan,
+)
 from abot.data.source import Source
 from abot.data.stage import PROGRESS
 
@@ -103,16 +110,21 @@ def convert(
             # The final job takes the lock itself, whenever Slurm runs it.
             lock.close()
             logs = out.with_name(out.name + ".slurm")
-            job = engine.submit_slurm(partial, out, len(plan.tasks), slurm, copy_videos, logs)
+            job = engine.submit_slurm(
+                partial, out, len(plan.tasks), slurm, copy_videos, translate, logs
+            )
             if progress:
                 print(f"submitted {len(plan.tasks)} tasks; {out} appears when Slurm job {job} "
                       f"has run (logs: {logs})", file=sys.stderr)  # fmt: skip
             return None
         t0 = time.perf_counter()
+        # Loading the language models takes seconds and holds the GIL: another process does it
+        # while the tasks run.
+        instructions = _Forked(check_instructions, plan, translate)
         with _Progress(partial, plan, progress):
             engine.run_local(partial, len(plan.tasks), workers or os.cpu_count() or 1)
         tasks = time.perf_counter() - t0
-        report, frames = finish(plan, partial, out, copy_videos)
+        report, frames = finish(plan, partial, out, copy_videos, instructions.result())
     finally:
         lock.close()
     if progress:
@@ -126,13 +138,19 @@ def convert(
     return report
 
 
-def finish(plan: Plan, work: Path, out: Path, copy_videos: bool) -> tuple[Report, int]:
+def finish(
+    plan: Plan,
+    work: Path,
+    out: Path,
+    copy_videos: bool,
+    verdicts: dict[tuple[int, str], InstructionVerdict],
+) -> tuple[Report, int]:
     """Builds the mix from the finished tasks in ``work`` and renames it to ``out``."""
     from abot.data.finalize import finalize
     from abot.data.uniact import META_REPORT
 
     built = work / "out"
-    report, frames = finalize(plan, work, built, copy_videos)
+    report, frames = finalize(plan, work, built, verdicts, copy_videos)
     if frames == 0:
         raise ConversionError(f"no episode survived cleaning; see {built / META_REPORT}")
     os.replace(built, out)
@@ -176,6 +194,35 @@ def lock(work: Path) -> IO[str]:
         held.close()
         raise ConversionError(f"{work} is in use by another conversion") from None
     return held
+
+
+class _Forked:
+    """``fn(*args)`` in a forked child process; :meth:`result` waits for its return value (or
+    raises its exception). Nothing is pickled on the way in, so any callable works."""
+
+    def __init__(self, fn: Any, *args: Any) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("fork")
+        self._queue = ctx.SimpleQueue()
+        self._process = ctx.Process(target=self._run, args=(fn, args), daemon=True)
+        self._process.start()
+
+    def _run(self, fn: Any, args: tuple[Any, ...]) -> None:
+        from abot.data.engine import die_with_parent
+
+        die_with_parent()
+        try:
+            self._queue.put((True, fn(*args)))
+        except BaseException as e:  # noqa: BLE001 - handed to the parent as it is
+            self._queue.put((False, e))
+
+    def result(self) -> Any:
+        ok, value = self._queue.get()
+        self._process.join()
+        if not ok:
+            raise value
+        return value
 
 
 class _Progress:

@@ -58,36 +58,47 @@ class StageStep:
 
 
 class FinalizeStep:
-    """The Slurm job after every task: builds the mix and renames it into place."""
+    """The Slurm job after every task: checks the instructions, builds the mix and renames it
+    into place."""
 
-    def __init__(self, work: Path, out: Path, copy_videos: bool) -> None:
+    def __init__(self, work: Path, out: Path, copy_videos: bool, translate: Any) -> None:
         self.work, self.out, self.copy_videos = str(work), str(out), copy_videos
+        self.translate = translate
 
     def __repr__(self) -> str:
         return f"abot conversion finalize ({self.out})"
 
     def __call__(self, data: Any, rank: int = 0, world_size: int = 1) -> Any:
         from abot.data.convert import finish, lock
+        from abot.data.plan import check_instructions
 
         held = lock(Path(self.work))
         try:
-            finish(load_plan(Path(self.work)), Path(self.work), Path(self.out), self.copy_videos)
+            plan = load_plan(Path(self.work))
+            verdicts = check_instructions(plan, self.translate)
+            finish(plan, Path(self.work), Path(self.out), self.copy_videos, verdicts)
         finally:
             held.close()
         return data
 
 
+def die_with_parent() -> None:
+    """Has the kernel end this (forked) process when its parent dies: a helper process would
+    otherwise outlive a killed conversion, holding its output pipes open."""
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() == 1:  # the parent died before the call
+        os._exit(1)
+
+
 class _DieWithParent:
-    """multiprocess's after-fork hook: datatrove's helper processes (its Manager) would outlive
-    a killed conversion, holding its output pipes open; the kernel ends them with it instead."""
+    """:func:`die_with_parent` as multiprocess's after-fork hook, for datatrove's Manager and
+    pool processes (the hook registry holds its objects weakly: keep one alive)."""
 
     def __call__(self, _: object) -> None:
-        import ctypes
-        import signal
-
-        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        if os.getppid() == 1:  # the parent died before the call
-            os._exit(1)
+        die_with_parent()
 
 
 _die_with_parent = _DieWithParent()
@@ -101,9 +112,12 @@ def run_local(work: Path, tasks: int, workers: int) -> None:
     multiprocess.util.register_after_fork(_die_with_parent, _die_with_parent)
     logger.disable("datatrove")  # its console summary; our own progress bar says more
     try:
+        # Forked workers start at once, with nothing to import; torch, which must not be forked
+        # while in use, is never imported by a conversion. (Forkserver and spawn would import
+        # the main module again, which fails for a script read from stdin.)
         _Local(
             [StageStep(work, quiet=True)], tasks=tasks, workers=max(1, min(workers, tasks)),
-            logging_dir=str(work / "engine"),
+            logging_dir=str(work / "engine"), start_method="fork",
         ).run()  # fmt: skip
     finally:
         logger.enable("datatrove")
@@ -137,8 +151,9 @@ class Slurm:
 
 
 def submit_slurm(
-    work: Path, out: Path, tasks: int, slurm: Slurm, copy_videos: bool, logs: Path
-) -> str:
+    work: Path, out: Path, tasks: int, slurm: Slurm, copy_videos: bool, translate: Any,
+    logs: Path,
+) -> str:  # fmt: skip
     """Submits the tasks as a job array and the final step as a job that waits for it;
     returns the final job's id. datatrove's logs go to ``logs``."""
     from datatrove.executor.slurm import SlurmPipelineExecutor
@@ -157,7 +172,7 @@ def submit_slurm(
         logging_dir=str(logs / "tasks"), slurm_logs_folder=str(logs / "slurm"), **common,
     )  # fmt: skip
     final = SlurmPipelineExecutor(
-        [FinalizeStep(work, out, copy_videos)], tasks=1, depends=stage, cpus_per_task=1,
+        [FinalizeStep(work, out, copy_videos, translate)], tasks=1, depends=stage, cpus_per_task=1,
         job_name=f"{slurm.job_name}-finalize", logging_dir=str(logs / "finalize"),
         slurm_logs_folder=str(logs / "slurm"), **common,
     )  # fmt: skip

@@ -20,7 +20,8 @@ import numpy as np
 import pyarrow as pa
 
 from abot.data import uniact as u
-from abot.data.cleaning import Report
+from abot.data import cleaning as cl
+from abot.data.cleaning import InstructionVerdict, Report
 from abot.data.lerobot_io import fixed_list
 from abot.data.plan import Plan, SourcePlan
 from abot.data.stage import part_paths, video_part
@@ -29,13 +30,24 @@ from abot.data.video import stream_info
 from abot_core.codec import NormStats
 
 
+# Rows per statistics update.
+STATS_ROWS = 1 << 16
+
+
 class IncompleteError(RuntimeError):
     """Finalising before every task has written its record."""
 
 
-def finalize(plan: Plan, work: Path, out: Path, copy_videos: bool = False) -> tuple[Report, int]:
-    """Writes the mix into ``out`` (replaced if it exists) from the parts in ``work``; returns
-    the report and the number of frames kept.
+def finalize(
+    plan: Plan,
+    work: Path,
+    out: Path,
+    verdicts: dict[tuple[int, str], InstructionVerdict],
+    copy_videos: bool = False,
+) -> tuple[Report, int]:
+    """Writes the mix into ``out`` (replaced if it exists) from the parts in ``work`` and the
+    instructions' ``verdicts`` (:func:`abot.data.plan.check_instructions`); returns the report
+    and the number of frames kept.
 
     Raises:
         IncompleteError: a task has not finished.
@@ -51,8 +63,15 @@ def finalize(plan: Plan, work: Path, out: Path, copy_videos: bool = False) -> tu
     (out / "meta").mkdir(parents=True)
     report, stats = Report(), GroupStats()
     datasets, frames = [], 0
+    # The mix's subtask table: every kept subtask instruction, in source and episode order.
+    subtasks: dict[str, int] = {}
     for p in plan.sources:
-        n = _member(plan, p, work, out, report, stats, copy_videos)
+        for ep in sorted(p.subtasks):
+            for _, _, text in p.subtasks[ep]:
+                if (clean := verdicts[p.index, text].text) is not None:
+                    subtasks.setdefault(clean, len(subtasks))
+    for p in plan.sources:
+        n = _member(plan, p, work, out, report, stats, verdicts, subtasks, copy_videos)
         frames += n
         if n:
             datasets.append(_entry(p, len(datasets)))
@@ -63,7 +82,7 @@ def finalize(plan: Plan, work: Path, out: Path, copy_videos: bool = False) -> tu
             "datasets": datasets,
             "embodiments": sorted({d["embodiment"] for d in datasets}),
             "cameras": cameras,
-            "subtasks": list(plan.subtasks),
+            "subtasks": list(subtasks),
             "cleaning": asdict(plan.cfg),
         }
         (out / u.META_SOURCES).write_text(json.dumps(meta, indent=1))
@@ -94,14 +113,24 @@ def _member(
     out: Path,
     report: Report,
     stats: GroupStats,
+    verdicts: dict[tuple[int, str], InstructionVerdict],
+    subtasks: dict[str, int],
     copy_videos: bool,
 ) -> int:
     """Writes source ``p``'s member; returns its frames (0: nothing kept, nothing written)."""
     s = p.source
     root = out / u.DATASETS / s.name
+    # The member's task table: its cleaned instructions, in the source's task order.
+    tasks: dict[str, int] = {}
+    member_task = np.full(max(p.task_text, default=0) + 1, -1, dtype=np.int64)
+    for ti, text in sorted(p.task_text.items()):
+        if (clean := verdicts[p.index, text].text) is not None:
+            member_task[ti] = tasks.setdefault(clean, len(tasks))
     ranks = [r for r, (i, _, _) in enumerate(plan.tasks) if i == p.index]
     records = [json.loads(part_paths(work, r)[1].read_text())["episodes"] for r in ranks]
     for rec in (e for episodes in records for e in episodes):
+        rec["rows"] = rec["kept"]  # the part holds its rows
+        _instructions(p, rec, verdicts, subtasks)
         report.add(s.name, rec["episode"], rec["frames"], rec["dropped"], rec["refined"],
                    rec["details"])  # fmt: skip
     if not any(e["kept"] for episodes in records for e in episodes):
@@ -110,27 +139,29 @@ def _member(
         s.spec.state_dim, {c.name: _feature(plan, c, work, ranks) for c in p.cameras}
     )
     writer = u.MemberWriter(root, features, p.info["fps"], p.info.get("robot_type"))
-    # lerobot's stats.json: every dim of every frame (abot's own statistics leave out masks).
-    plain = {k: NormStats(14, QUANTILES) for k in (u.ACTION, u.STATE)}
-    mask = np.asarray(s.spec.mask, dtype=bool)
+    numbers = _Statistics(stats, s.name, s.embodiment, np.asarray(s.spec.mask, dtype=bool))
     linked: set[tuple[str, int, int]] = set()
     files = 0  # re-encoded files written per camera so far
     for rank, episodes in zip(ranks, records, strict=True):
-        kept = [e for e in episodes if e["kept"]]
+        staged = [e for e in episodes if e["rows"]]
+        kept = [e for e in staged if e["kept"]]
         if not kept:
             continue
         with pa.memory_map(str(part_paths(work, rank)[0])) as source:
             table = pa.ipc.open_file(source).read_all()
-        action, state = fixed_list(table, u.ACTION), fixed_list(table, u.STATE)
+        starts = np.cumsum([0] + [e["frames"] for e in staged])
+        table = pa.concat_tables(
+            table.slice(starts[i], e["frames"]) for i, e in enumerate(staged) if e["kept"]
+        )
+        task = member_task[table["task_index"].to_numpy()]
+        sub = np.concatenate([e["subtask_index"] for e in kept])
+        table = table.set_column(
+            table.schema.get_field_index("task_index"), "task_index", pa.array(task)
+        ).append_column(u.SUBTASK_INDEX, pa.array(sub))
+        numbers.add(fixed_list(table, u.ACTION), fixed_list(table, u.STATE))
         meta = []
-        row = 0
         for e in kept:
-            a, st = action[row : row + e["frames"]], state[row : row + e["frames"]]
-            row += e["frames"]
-            stats.add(s.name, s.embodiment, a, st, mask)
-            plain[u.ACTION].update(a)
-            plain[u.STATE].update(st)
-            m: dict[str, Any] = {"tasks": e["tasks"]}
+            m: dict[str, Any] = {"tasks": e["instructions"]}
             for cam in p.cameras:
                 key = f"videos/{u.IMAGE_PREFIX}{cam.name}/"
                 span = e["videos"].get(cam.name)
@@ -154,6 +185,7 @@ def _member(
                 )
                 _link(video_part(work, rank, cam.name), dst, copy=False)
             files += 1
+    numbers.close()
     names = {c.key: c.name for c in p.cameras}
     for key, chunk, file in sorted(linked):
         src = s.root / p.info["video_path"].format(
@@ -163,8 +195,69 @@ def _member(
             video_key=u.IMAGE_PREFIX + names[key], chunk_index=chunk, file_index=file
         )
         _link(src, dst, copy_videos)
-    writer.close(list(p.member_tasks), {k: v.to_dict() for k, v in plain.items()})
+    writer.close(list(tasks), {k: v.to_dict() for k, v in numbers.plain.items()})
     return writer.frames
+
+
+def _instructions(
+    p: SourcePlan,
+    rec: dict[str, Any],
+    verdicts: dict[tuple[int, str], InstructionVerdict],
+    subtasks: dict[str, int],
+) -> None:
+    """Applies the verdicts on an episode's instructions and subtasks to its record: drops,
+    refinements, its cleaned instructions and (when kept) its frames' subtask indices."""
+    for ti in rec["tasks"]:
+        v = verdicts[p.index, p.task_text[ti]]
+        rec["dropped"] += v.dropped
+        rec["refined"] += v.refined
+        if v.dropped:
+            rec["details"].append(f"{v.dropped[0]}: {v.detail}")
+    sub = np.full(rec["frames"], -1, dtype=np.int64)
+    for a, b, text in p.subtasks.get(rec["episode"], []):
+        v = verdicts[p.index, text]
+        if v.text is None:
+            rec["refined"].append(cl.SUBTASK_DROPPED)
+            rec["details"].append(
+                f"{cl.SUBTASK_DROPPED}: frames [{a}, {b}): {v.dropped[0]} {v.detail}"
+            )
+        else:
+            sub[a:b] = subtasks[v.text]
+    rec["kept"] = not rec["dropped"]
+    rec["subtask_index"] = sub
+    rec["instructions"] = list(
+        dict.fromkeys(str(verdicts[p.index, p.task_text[ti]].text) for ti in rec["tasks"])
+    )
+
+
+class _Statistics:
+    """A member's unified actions and states into abot's statistics (masked dims left out) and
+    lerobot's (``plain``: every dim), in blocks of ``STATS_ROWS`` rows whatever the tasks were,
+    so that the result depends on the member's rows alone (an update per episode would also
+    cost more: each call pays for a whole histogram)."""
+
+    def __init__(self, stats: GroupStats, name: str, embodiment: str, mask: np.ndarray) -> None:
+        self.stats, self.name, self.embodiment, self.mask = stats, name, embodiment, mask
+        self.plain = {k: NormStats(14, QUANTILES) for k in (u.ACTION, u.STATE)}
+        self._rows: list[tuple[np.ndarray, np.ndarray]] = []
+        self._n = 0
+
+    def add(self, action: np.ndarray, state: np.ndarray) -> None:
+        self._rows.append((action, state))
+        self._n += len(action)
+        while self._n >= STATS_ROWS:
+            self._update(STATS_ROWS)
+
+    def close(self) -> None:
+        if self._n:
+            self._update(self._n)
+
+    def _update(self, n: int) -> None:
+        action, state = (np.concatenate(x) for x in zip(*self._rows, strict=True))
+        self.stats.add(self.name, self.embodiment, action[:n], state[:n], self.mask)
+        self.plain[u.ACTION].update(action[:n])
+        self.plain[u.STATE].update(state[:n])
+        self._rows, self._n = [(action[n:], state[n:])], self._n - n
 
 
 def _feature(plan: Plan, cam: Any, work: Path, ranks: list[int]) -> dict[str, Any]:

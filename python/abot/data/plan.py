@@ -1,10 +1,11 @@
 """The plan of a conversion: every source checked and read once, and the work cut into tasks.
 
 Planning reads only metadata (``info.json``, ``meta/episodes``, ``meta/tasks.parquet``, the
-subtask file) and decides everything that does not need the frames: which episodes have an
-abnormal length, each instruction's verdict, each member's task table, the mix's subtask table,
-and the tasks — contiguous episode ranges of one source — that the engine runs. A plan is
-picklable; its :func:`fingerprint` is what a resumed conversion must match.
+subtask file) and decides what does not need the frames: which episodes have an abnormal
+length, and the tasks — contiguous episode ranges of one source — that the engine runs. A plan
+is picklable; its :func:`fingerprint` is what a resumed conversion must match. The instructions'
+verdicts (:func:`check_instructions`) are applied when the parts are put together, so that
+loading the language models overlaps the tasks.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import hashlib
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -70,8 +71,6 @@ class SourcePlan:
     length_own_task: np.ndarray  # (E,) bool: that median is its task's, not the dataset's
     subtasks: dict[int, list[tuple[int, int, str]]]  # episode -> [start, end) spans
     task_text: dict[int, str]  # the source's task_index -> raw instruction
-    member_task: dict[int, int]  # the source's task_index -> the member's (-1: dropped)
-    member_tasks: tuple[str, ...]  # the member's task table (cleaned instructions)
     cameras: tuple[Camera, ...]
 
     @property
@@ -85,8 +84,6 @@ class Plan:
 
     sources: tuple[SourcePlan, ...]
     cfg: CleaningConfig
-    verdicts: dict[tuple[int, str], InstructionVerdict]  # (source, raw text)
-    subtasks: tuple[str, ...]  # the mix's subtask table (cleaned)
     reencode: Reencode | None
     tasks: tuple[tuple[int, int, int], ...]
     translate: str  # the translate hook's name ("" for none)
@@ -120,33 +117,26 @@ def make_plan(
             refused.append(f"  {s.name}: {_reason(s, e)}: {e}")
     if refused:
         raise SourceError("refused (nothing was written):\n" + "\n".join(refused))
-    verdicts = {}
-    for p in plans:
-        texts = set(p.task_text.values()) | {t for v in p.subtasks.values() for _, _, t in v}
-        for t in sorted(texts):
-            verdicts[p.index, t] = cl.check_instruction(t, cfg, translate)
-    table: dict[str, int] = {}
-    members = []
-    for p in plans:
-        member: dict[str, int] = {}
-        mapping = {}
-        for ti, text in sorted(p.task_text.items()):
-            clean = verdicts[p.index, text].text
-            mapping[ti] = -1 if clean is None else member.setdefault(clean, len(member))
-        members.append(replace(p, member_task=mapping, member_tasks=tuple(member)))
-        for ep in sorted(p.subtasks):
-            for _, _, text in p.subtasks[ep]:
-                clean = verdicts[p.index, text].text
-                if clean is not None:
-                    table.setdefault(clean, len(table))
     tasks = []
-    for p in members:
+    for p in plans:
         n = len(p.episodes.index)
         for chunk in np.array_split(np.arange(n), max(1, math.ceil(n / episodes_per_task))):
             if len(chunk):
                 tasks.append((p.index, int(chunk[0]), int(chunk[-1]) + 1))
     hook = "" if translate is None else getattr(translate, "__qualname__", repr(translate))
-    return Plan(tuple(members), cfg, verdicts, tuple(table), reencode, tuple(tasks), hook)
+    return Plan(tuple(plans), cfg, reencode, tuple(tasks), hook)
+
+
+def check_instructions(
+    plan: Plan, translate: Translate | None = None
+) -> dict[tuple[int, str], InstructionVerdict]:
+    """The verdict on every instruction and subtask text, keyed by (source index, raw text)."""
+    verdicts = {}
+    for p in plan.sources:
+        texts = set(p.task_text.values()) | {t for v in p.subtasks.values() for _, _, t in v}
+        for t in sorted(texts):
+            verdicts[p.index, t] = cl.check_instruction(t, plan.cfg, translate)
+    return verdicts
 
 
 def _reason(source: Source, error: Exception) -> str:
@@ -163,8 +153,8 @@ def _source_plan(index: int, source: Source, cfg: CleaningConfig) -> SourcePlan:
     feats = info["features"]
     cameras = tuple(Camera(k, name, dict(feats[k])) for k, name in source.cameras.items())
     return SourcePlan(
-        index, source, info, episodes, outlier, median, own, subtasks,
-        read_tasks(source.root), {}, (), cameras,
+        index, source, info, episodes, outlier, median, own, subtasks, read_tasks(source.root),
+        cameras,
     )  # fmt: skip
 
 

@@ -1,12 +1,14 @@
 """One conversion task: a range of one source's episodes converted, checked and written.
 
 For each episode the native actions and states become unified actions (T, 14), unified states
-(T, 14) and the action mask (``abot_core``), and the cleaning rules run — the image rules on
-``CleaningConfig.frames_per_episode`` evenly spaced frames per camera, never on every frame.
-The kept episodes' rows go to ``parts/<rank>.arrow`` in the member's column layout (PNG image
-bytes copied as they are; video cameras have no column), then ``parts/<rank>.json`` records
-every episode's verdict; both appear by rename, the record last, so a task is done exactly when
-its record exists. Neither torch nor lerobot is imported here.
+(T, 14) and the action mask (``abot_core``), and the cleaning rules on numbers and frames run —
+the image rules on ``CleaningConfig.frames_per_episode`` evenly spaced frames per camera, never
+on every frame. The rows of the episodes they keep go to ``parts/<rank>.arrow`` in the member's
+column layout, but for ``task_index`` (still the source's) and ``subtask_index`` (added at the
+end, with the instructions' verdicts); PNG image bytes are copied as they are and video cameras
+have no column. Then ``parts/<rank>.json`` records every episode's verdict. Both appear by
+rename, the record last, so a task is done exactly when its record exists. Neither torch nor
+lerobot is imported here.
 """
 
 from __future__ import annotations
@@ -57,12 +59,11 @@ def run_task(plan: Plan, rank: int, work: Path) -> None:
     (work / PARTS).mkdir(parents=True, exist_ok=True)
     (work / PROGRESS).mkdir(exist_ok=True)
     reader = EpisodeReader(p.source.root, p.info, p.episodes)
-    subtask_index = {t: i for i, t in enumerate(plan.subtasks)}
     writers: dict[str, VideoWriter] = {}  # re-encoding: opened at the first kept episode
     tables, records = [], []
     with open(work / PROGRESS / f"{rank:05d}", "wb", buffering=0) as progress:
         for pos in range(first, stop):
-            record, table = _episode(plan, p, reader, pos, subtask_index)
+            record, table = _episode(plan, p, reader, pos)
             if table is not None and plan.reencode is not None:
                 _reencode(plan, p, reader, pos, record, work, rank, writers)
             records.append(record)
@@ -89,7 +90,6 @@ def _episode(
     p: SourcePlan,
     reader: EpisodeReader,
     pos: int,
-    subtask_index: dict[str, int],
 ) -> tuple[dict[str, Any], pa.Table | None]:
     """One episode's record and, when kept, its rows."""
     s, cfg = p.source, plan.cfg
@@ -98,7 +98,6 @@ def _episode(
     actions, states = fixed_list(rows, s.action_key), fixed_list(rows, s.state_key)
     length = len(actions)
     dropped: list[str] = []
-    refined: list[str] = []
     details: list[str] = []
     unified = ustate = np.zeros((length, 14))
     mask = np.asarray(s.spec.mask, dtype=bool)
@@ -138,41 +137,23 @@ def _episode(
             f"{s.root}: episode {ep} uses task_index {min(unknown)}, which "
             "meta/tasks.parquet does not list"
         )
-    if any(k in p.info["features"] for k in s.exclude_cameras):
-        refined.append(cl.EXCLUDED_CAMERA)
-    used = sorted(set(task_index.tolist()))
-    for ti in used:
-        v = plan.verdicts[p.index, p.task_text[ti]]
-        dropped += v.dropped
-        refined += v.refined
-        if v.dropped:
-            details.append(f"{v.dropped[0]}: {v.detail}")
-    sub = np.full(length, -1, dtype=np.int64)
-    for a, b, text in p.subtasks.get(ep, []):
-        v = plan.verdicts[p.index, text]
-        if v.text is None:
-            refined.append(cl.SUBTASK_DROPPED)
-            details.append(f"{cl.SUBTASK_DROPPED}: frames [{a}, {b}): {v.dropped[0]} {v.detail}")
-        else:
-            sub[a:b] = subtask_index[v.text]
+    excluded = any(k in p.info["features"] for k in s.exclude_cameras)
+    refined = [cl.EXCLUDED_CAMERA] if excluded else []
     record: dict[str, Any] = {
         "episode": ep, "frames": length, "kept": not dropped, "dropped": dropped,
-        "refined": refined, "details": details,
+        "refined": refined, "details": details, "tasks": sorted(set(task_index.tolist())),
     }  # fmt: skip
     if dropped:
         return record, None
-    member_task = np.array([p.member_task[int(t)] for t in task_index], dtype=np.int64)
-    record["tasks"] = [p.member_tasks[int(t)] for t in dict.fromkeys(member_task.tolist())]
     columns: dict[str, pa.Array] = {
         u.ACTION: u.fixed(unified, pa.float64()),
         u.STATE: u.fixed(ustate, pa.float64()),
         u.NATIVE_STATE: u.fixed(states.astype(np.float32), pa.float32()),
         u.ACTION_MASK: u.fixed(np.tile(mask, (length, 1)), pa.bool_()),
         u.SOURCE_EPISODE: pa.array(np.full(length, ep, dtype=np.int64)),
-        u.SUBTASK_INDEX: pa.array(sub),
         "timestamp": pa.array(stamps.astype(np.float32)),
         "frame_index": pa.array(fixed_list(rows, "frame_index", np.int64)[:, 0]),
-        "task_index": pa.array(member_task),
+        "task_index": pa.array(task_index),
     }
     videos: dict[str, list[float]] = {}
     for cam in p.cameras:
@@ -183,7 +164,8 @@ def _episode(
             start, end = p.episodes.video_span[cam.key][pos]
             videos[cam.name] = [int(chunk), int(file), float(start), float(end)]
         else:
-            columns[u.IMAGE_PREFIX + cam.name] = reader.rows(pos, [cam.key])[cam.key].combine_chunks()
+            column = reader.rows(pos, [cam.key])[cam.key]
+            columns[u.IMAGE_PREFIX + cam.name] = column.combine_chunks()
     record["videos"] = videos
     return record, pa.table(columns)
 

@@ -8,8 +8,9 @@ Stored as ``meta/abot_stats.json``::
      "embodiments": {e: {"action": {...}, "observation.state": {...}}},
      "overall":     {"action": {...}, "observation.state": {...}}}
 
-each ``{...}`` in lerobot's stats.json keys (mean, std, min, max, count, q01, q99) plus the
-sketch that lets later merges stay exact.
+each ``{...}`` in lerobot's stats.json keys (mean, std, min, max, count, q01 ... q99); the
+datasets' entries also carry the sketch that keeps later merges exact (the embodiments' and the
+overall figures are merges of them, so they do not repeat it).
 """
 
 from __future__ import annotations
@@ -59,13 +60,14 @@ class GroupStats:
         """The JSON layout of the module docstring."""
         emb, overall = self.merged()
 
-        def pack(d: dict[str, NormStats]) -> dict[str, Any]:
-            return {k: d[k].to_dict(sketch=True) for k in KEYS}
+        def pack(d: dict[str, NormStats], sketch: bool = False) -> dict[str, Any]:
+            return {k: d[k].to_dict(sketch=sketch) for k in KEYS}
 
         return {
             "quantiles": list(self.quantiles),
             "datasets": {
-                n: {"embodiment": e["embodiment"], **pack(e)} for n, e in self.datasets.items()
+                n: {"embodiment": e["embodiment"], **pack(e, sketch=True)}
+                for n, e in self.datasets.items()
             },
             "embodiments": {n: pack(e) for n, e in emb.items()},
             "overall": pack(overall),
@@ -73,7 +75,7 @@ class GroupStats:
 
     def save(self, path: Path) -> None:
         """Writes :meth:`to_dict` as JSON."""
-        path.write_text(json.dumps(self.to_dict()))
+        path.write_text(json.dumps(self.to_dict(), separators=(",", ":")))
 
 
 def load_stats(root: str | Path) -> dict[str, Any]:
