@@ -1,39 +1,98 @@
-"""Loader and conversion throughput against LeRobotDataset, in one run on the same fixtures.
+"""Loader throughput and peak memory against LeRobotDataset, in one run on the same frames.
 
-    .venv/bin/python benches/bench_loader.py
+    .venv/bin/python benches/bench_loader.py [--fixtures DIR] [--skip-png]
 
-Fixtures (written by lerobot's writer): LIBERO-style, 40 episodes x 100 frames at 20 fps,
-numbers only and with one 64x64 image feature. Items/s with 16-step action chunks, batch 32,
-shuffled, num_workers 0 and 2: LeRobotDataset + delta_timestamps, our raw mode (the same native
-chunks) and UniActDataset on the converted dataset (normalised unified chunks + masks).
-Conversion: frames/s of `convert` (2 staging processes), from the start to the renamed output.
+Items/s with 16-step action chunks, batch 32, shuffled (RandomSampler, seed 0), after one
+warm-up batch, with num_workers 0 and 2; each loader runs in a process of its own, whose peak
+resident memory (its own and its workers', summed) is reported.
+
+- PNG / numbers (fixtures written by lerobot's writer, 40 episodes x 100 frames at 20 fps):
+  LeRobotDataset + delta_timestamps, our raw mode (the same native chunks) and UniActDataset
+  on the converted mix.
+- Video: the 200-episode, two-camera 256x256 AV1 fixture of benches/bench_convert.py
+  (``--fixtures``, written there if missing), converted with ``abot convert``; both cameras
+  served at 224x224. LeRobotDataset (``video_backend="pyav"``, a torchvision Resize to 224 as
+  its image transform) on the converted member against UniActDataset(image_size=224): the
+  same frames, decoded from the same files.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
+import platform
 import shutil
+import subprocess
 import sys
 import tempfile
+import threading
 import time
+from datetime import datetime, timezone
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-import torch
-from torch.utils.data import DataLoader, RandomSampler
-
-from abot.data.convert import convert
-from abot.data.fixtures import write_libero
-from abot.data.loader import RawDataset, UniActDataset, make_loader
-from abot.data.source import Source
-
-H, BATCH, EPISODES, LENGTH = 16, 32, 40, 100
+H, BATCH = 16, 32
 
 
-def items_per_s(loader: DataLoader, batches: int) -> float:
+def _tree_rss(pid: int) -> int:
+    """Resident bytes of ``pid`` and its descendants."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            children.setdefault(int(fields[1]), []).append(int(d.name))
+            rss[int(d.name)] = int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
+        except (OSError, IndexError, ValueError):
+            continue
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        total += rss.get(p, 0)
+        todo += children.get(p, [])
+    return total
+
+
+def measure(kind: str, root: str, workers: int, batches: int, extra: dict) -> dict:
+    """Runs in a child process: items/s and peak memory of one loader."""
+    import torch
+    from torch.utils.data import DataLoader, RandomSampler
+
+    peak = [0]
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(0.05):
+            peak[0] = max(peak[0], _tree_rss(os.getpid()))
+
+    threading.Thread(target=sample, daemon=True).start()
+    g = torch.Generator().manual_seed(0)
+    if kind == "lerobot":
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        kw = {}
+        if extra.get("video"):
+            from torchvision.transforms import Resize
+
+            kw = {"video_backend": "pyav", "image_transforms": Resize((224, 224))}
+        ds = LeRobotDataset("bench/x", root=root, tolerance_s=1e-4,
+                            delta_timestamps={"action": [i / 20 for i in range(H)]}, **kw)  # fmt: skip
+        loader = DataLoader(ds, BATCH, sampler=RandomSampler(ds, generator=g),
+                            num_workers=workers)  # fmt: skip
+    else:
+        from abot.data.loader import RawDataset, UniActDataset, make_loader
+
+        if kind == "raw":
+            ds = RawDataset(root, H, images=extra["images"])
+        else:
+            ds = UniActDataset(root, H, image_size=extra.get("image_size"))
+        loader = make_loader(ds, BATCH, sampler=RandomSampler(ds, generator=g),
+                             num_workers=workers, persistent_workers=True)  # fmt: skip
     it = iter(loader)
-    next(it)  # warm-up: worker start-up and first decode
+    next(it)  # warm-up: worker start-up and first decodes
     t0 = time.perf_counter()
     n = 0
     for _ in range(batches):
@@ -43,67 +102,89 @@ def items_per_s(loader: DataLoader, batches: int) -> float:
             it = iter(loader)
             b = next(it)
         n += len(b["action"])
-    return n / (time.perf_counter() - t0)
+    rate = n / (time.perf_counter() - t0)
+    stop.set()
+    return {"items_s": rate, "peak_mb": peak[0] / 2**20}
+
+
+def child(kind: str, root: Path, workers: int, batches: int, **extra: object) -> dict:
+    code = (
+        "import json, sys; sys.path.insert(0, {here!r}); import bench_loader as b; "
+        "print(json.dumps(b.measure({kind!r}, {root!r}, {workers}, {batches}, {extra!r})))"
+    ).format(here=str(Path(__file__).parent), kind=kind, root=str(root), workers=workers,
+             batches=batches, extra=extra)  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True).stdout  # fmt: skip
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def png_rows(tmp: Path) -> list[tuple]:
+    from abot.data.convert import convert
+    from abot.data.fixtures import write_libero
+    from abot.data.source import Source
+
+    rows = []
+    for label, cams in (("numbers only", ()), ("one 64x64 PNG image", ("image",))):
+        root = write_libero(tmp / f"src{len(cams)}", 40, 100, 64, cameras=cams)
+        src = Source.from_preset("libero", root)
+        src = Source(**{**src.__dict__,
+                        "cameras": {f"observation.images.{c}": "main" for c in cams}})  # fmt: skip
+        convert([src], tmp / f"out{len(cams)}", progress=False)
+        images = [f"observation.images.{c}" for c in cams]
+        for workers in (0, 2):
+            peer = child("lerobot", root, workers, 15 if cams else 40)
+            raw = child("raw", root, workers, 300, images=images)
+            uni = child("uniact", tmp / f"out{len(cams)}", workers, 300)
+            rows.append((label, workers, peer, raw, uni))
+            print(label, workers, peer, raw, uni, file=sys.stderr)
+    return rows
+
+
+def video_rows(fixtures: Path, tmp: Path) -> list[tuple]:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_convert import fixture, source_file
+
+    root = fixture(fixtures, "video", 200)
+    out = tmp / "video-mix"
+    subprocess.run([sys.executable, "-m", "abot", "convert", str(source_file(tmp, root, True)),
+                    "--out", str(out)], check=True, capture_output=True)  # fmt: skip
+    member = out / "datasets" / root.name
+    rows = []
+    for workers in (0, 2):
+        peer = child("lerobot", member, workers, 8, video=True)
+        uni = child("uniact", out, workers, 40, image_size=224)
+        rows.append(("two 256x256 AV1 videos, served at 224x224", workers, peer, uni))
+        print(rows[-1], file=sys.stderr)
+    return rows
 
 
 def main() -> None:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    tmp = Path(tempfile.mkdtemp(prefix="abot-bench-"))
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--fixtures", type=Path, default=Path(tempfile.gettempdir()) / "abot-bench")
+    parser.add_argument("--skip-png", action="store_true", help="only the video fixture")
+    args = parser.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="abot-bench-loader-"))
     try:
-        rows = []
-        for label, cams in (("numbers only", ()), ("one 64x64 image", ("image",))):
-            root = write_libero(tmp / f"src{len(cams)}", EPISODES, LENGTH, 64, cameras=cams)
-            src = Source.from_preset("libero", root)
-            src = Source(
-                **{**src.__dict__, "cameras": {f"observation.images.{c}": "main" for c in cams}}
-            )
-            t0 = time.perf_counter()
-            convert([src], tmp / f"out{len(cams)}", workers=2, progress=False)
-            conv = EPISODES * LENGTH / (time.perf_counter() - t0)
-            ref = LeRobotDataset(
-                "bench/x", root=root, delta_timestamps={"action": [i / 20 for i in range(H)]}
-            )
-            raw = RawDataset(root, H, images=[f"observation.images.{c}" for c in cams])
-            uni = UniActDataset(tmp / f"out{len(cams)}", H)
-            for workers in (0, 2):
-                g = torch.Generator().manual_seed(0)
-                peer = DataLoader(
-                    ref, BATCH, sampler=RandomSampler(ref, generator=g), num_workers=workers
-                )
-                kw = {"batch_size": BATCH, "num_workers": workers, "persistent_workers": True}
-                ours_raw = make_loader(raw, sampler=RandomSampler(raw, generator=g), **kw)
-                ours_uni = make_loader(uni, sampler=RandomSampler(uni, generator=g), **kw)
-                p = items_per_s(peer, 15 if cams else 40)
-                r = items_per_s(ours_raw, 300)
-                u = items_per_s(ours_uni, 300)
-                rows.append((label, workers, p, r, u))
-                print(
-                    f"{label:16} workers={workers}: lerobot {p:9.0f}  raw {r:9.0f} "
-                    f"({r / p:5.0f}x)  "
-                    f"uniact {u:9.0f} ({u / p:5.0f}x) items/s",
-                    file=sys.stderr,
-                )
-            rows.append((label, "convert", conv, 0, 0))
-            print(f"{label:16} convert: {conv:.0f} frames/s", file=sys.stderr)
-        print(
-            "\n| fixture | workers | LeRobotDataset | ours, raw mode | ours, UniACT "
-            "| raw / lerobot | UniACT / lerobot |"
-        )
-        print("|---|---|---|---|---|---|---|")
-        for label, w, p, r, u in rows:
-            if w == "convert":
-                continue
-            print(
-                f"| {label} | {w} | {p:,.0f} | {r:,.0f} | {u:,.0f} "
-                f"| {r / p:,.0f}x | {u / p:,.0f}x |"
-            )
-        print("\n| fixture | conversion (frames/s, 2 processes) |\n|---|---|")
-        for label, w, p, _, _ in rows:
-            if w == "convert":
-                print(f"| {label} | {p:,.0f} |")
+        png = [] if args.skip_png else png_rows(tmp)
+        video = video_rows(args.fixtures, tmp)
     finally:
         shutil.rmtree(tmp)
+    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    print(f"\n{now}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
+
+    def cell(r: dict) -> str:
+        return f"{r['items_s']:,.0f} ({r['peak_mb']:,.0f} MB)"
+
+    if png:
+        print("\n| fixture | workers | LeRobotDataset | ours, raw mode | ours, UniACT "
+              "| raw / lerobot | UniACT / lerobot |\n|---|---|---|---|---|---|---|")
+        for label, w, p, r, u in png:
+            print(f"| {label} | {w} | {cell(p)} | {cell(r)} | {cell(u)} "
+                  f"| {r['items_s'] / p['items_s']:,.0f}x | {u['items_s'] / p['items_s']:,.0f}x |")
+    print("\n| fixture | workers | LeRobotDataset (pyav) | UniActDataset | ratio |\n|---|---|---|---|---|")
+    for label, w, p, u in video:
+        print(f"| {label} | {w} | {cell(p)} | {cell(u)} | {u['items_s'] / p['items_s']:.1f}x |")
+    print("\nitems/s (peak resident memory of the loader's processes)")
 
 
 if __name__ == "__main__":

@@ -169,6 +169,13 @@ def test_statistics_equal_numpy_on_the_pooled_frames(mix):
                 assert abs(st[key][j] - np.quantile(x, q)) <= 3.1e-5 * span + 1e-15
     emb = stats["embodiments"]["franka_panda_osc"]["action"].to_dict()
     assert emb["count"] == groups["libero"].to_dict()["count"]
+    # The datasets' sketches (kept apart from what the loader reads) merge to the overall ones.
+    from abot_core.codec import NormStats
+
+    sk = {n: NormStats.load(out / "meta" / "abot_sketches" / f"{n}.action.json")
+          for n in ("libero", "aloha")}  # fmt: skip
+    assert sk["libero"].to_dict() == groups["libero"].to_dict()
+    assert sk["libero"].merge(sk["aloha"]).to_dict() == groups["overall"].to_dict()
 
 
 def test_subtask_instructions_are_frame_aligned(mix):

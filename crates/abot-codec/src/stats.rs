@@ -760,9 +760,16 @@ impl NormStats {
 }
 
 impl NormStats {
-    /// [`NormStats::to_json`] as text.
+    /// [`NormStats::to_json`] as text: pretty-printed, but for a sketch (up to 2^16 bins per
+    /// dimension, which indentation would triple in size).
     pub fn to_json_string(&self, sketch: bool) -> Result<String> {
-        serde_json::to_string_pretty(&self.to_json(sketch)?).map_err(|e| CodecError::Value {
+        let value = self.to_json(sketch)?;
+        let text = if sketch {
+            serde_json::to_string(&value)
+        } else {
+            serde_json::to_string_pretty(&value)
+        };
+        text.map_err(|e| CodecError::Value {
             arg: "self",
             message: e.to_string(),
         })

@@ -8,9 +8,10 @@ Stored as ``meta/abot_stats.json``::
      "embodiments": {e: {"action": {...}, "observation.state": {...}}},
      "overall":     {"action": {...}, "observation.state": {...}}}
 
-each ``{...}`` in lerobot's stats.json keys (mean, std, min, max, count, q01 ... q99); the
-datasets' entries also carry the sketch that keeps later merges exact (the embodiments' and the
-overall figures are merges of them, so they do not repeat it).
+each ``{...}`` in lerobot's stats.json keys (mean, std, min, max, count, q01 ... q99). The
+sketches that keep later merges exact — the datasets'; the embodiments' and the overall ones
+are merges of them — go to ``meta/abot_sketches/<dataset>.<key>.json`` (``NormStats.load``
+reads one back, mergeable): up to megabytes each, which the loader never needs.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 from abot_core.codec import NormStats
 
 KEYS = ("action", "observation.state")
+SKETCHES = "abot_sketches"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 
 
@@ -60,22 +62,27 @@ class GroupStats:
         """The JSON layout of the module docstring."""
         emb, overall = self.merged()
 
-        def pack(d: dict[str, NormStats], sketch: bool = False) -> dict[str, Any]:
-            return {k: d[k].to_dict(sketch=sketch) for k in KEYS}
+        def pack(d: dict[str, NormStats]) -> dict[str, Any]:
+            return {k: d[k].to_dict() for k in KEYS}
 
         return {
             "quantiles": list(self.quantiles),
             "datasets": {
-                n: {"embodiment": e["embodiment"], **pack(e, sketch=True)}
-                for n, e in self.datasets.items()
+                n: {"embodiment": e["embodiment"], **pack(e)} for n, e in self.datasets.items()
             },
             "embodiments": {n: pack(e) for n, e in emb.items()},
             "overall": pack(overall),
         }
 
     def save(self, path: Path) -> None:
-        """Writes :meth:`to_dict` as JSON."""
-        path.write_text(json.dumps(self.to_dict(), separators=(",", ":")))
+        """Writes :meth:`to_dict` as JSON to ``path``, and the datasets' sketches next to it
+        (``abot_sketches/<dataset>.<key>.json``)."""
+        path.write_text(json.dumps(self.to_dict(), indent=1))
+        sketches = path.parent / SKETCHES
+        sketches.mkdir(exist_ok=True)
+        for name, entry in self.datasets.items():
+            for k in KEYS:
+                entry[k].save(sketches / f"{name}.{k}.json", sketch=True)
 
 
 def load_stats(root: str | Path) -> dict[str, Any]:
