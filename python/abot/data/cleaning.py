@@ -77,8 +77,9 @@ class CleaningConfig:
     min_sharpness: float = 10.0
     # Episodes with more than this share of blurred sampled frames are dropped.
     max_blur_fraction: float = 0.5
-    # Frames sampled per episode and camera for the image rules (evenly spaced): the image
-    # rules cost a PNG decode each.
+    # Frames sampled per episode and camera for the image rules (evenly spaced; from a video,
+    # each is the nearest keyframe at or before its place in the episode, which decodes alone):
+    # each costs a decode, and a conversion decodes no other frame.
     frames_per_episode: int = 8
     # Robust z-score |0.6745 (L - median) / MAD| above which an episode length is abnormal
     # (Iglewicz & Hoaglin's outlier rule), among the episodes of its task; applied with at

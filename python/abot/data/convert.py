@@ -32,8 +32,8 @@ from abot.data.plan import (
     EPISODES_PER_TASK,
     Plan,
     Reencode,
-    check_instructions,
     fingerprint,
+    instructions,
     make_plan,
 )
 from abot.data.source import Source
@@ -100,8 +100,16 @@ def convert(
     for s in sources:
         if out.is_relative_to(s.root) or s.root.is_relative_to(out):
             raise ConversionError(f"--out {out} overlaps source {s.name!r} at {s.root}")
-    plan = make_plan(sources, cfg, translate, reencode, episodes_per_task)
-    lock = _claim(partial, fingerprint(plan))
+    # Loading the language models takes seconds and holds the GIL: a forked process loads
+    # them now and checks the instructions while this one plans and the tasks run.
+    checker = _Checker(cfg, translate) if slurm is None else None
+    try:
+        plan = make_plan(sources, cfg, translate, reencode, episodes_per_task)
+        lock = _claim(partial, fingerprint(plan))
+    except BaseException:
+        if checker is not None:
+            checker.close()
+        raise
     try:
         from abot.data import engine
 
@@ -117,16 +125,17 @@ def convert(
                 print(f"submitted {len(plan.tasks)} tasks; {out} appears when Slurm job {job} "
                       f"has run (logs: {logs})", file=sys.stderr)  # fmt: skip
             return None
+        assert checker is not None
+        checker.check(instructions(plan))
         t0 = time.perf_counter()
-        # Loading the language models takes seconds and holds the GIL: another process does it
-        # while the tasks run.
-        instructions = _Forked(check_instructions, plan, translate)
         with _Progress(partial, plan, progress):
             engine.run_local(partial, len(plan.tasks), workers or os.cpu_count() or 1)
         tasks = time.perf_counter() - t0
-        report, frames = finish(plan, partial, out, copy_videos, instructions.result())
+        report, frames = finish(plan, partial, out, copy_videos, checker.result())
     finally:
         lock.close()
+        if checker is not None:
+            checker.close()
     if progress:
         total = time.perf_counter() - t0
         print(report.table())
@@ -196,33 +205,46 @@ def lock(work: Path) -> IO[str]:
     return held
 
 
-class _Forked:
-    """``fn(*args)`` in a forked child process; :meth:`result` waits for its return value (or
-    raises its exception). Nothing is pickled on the way in, so any callable works."""
+class _Checker:
+    """Instruction verdicts from a forked process (nothing is pickled on the way in, so any
+    translate hook works): it loads the language models at once, then checks the texts that
+    :meth:`check` sends; :meth:`result` waits for the verdicts or raises the child's error."""
 
-    def __init__(self, fn: Any, *args: Any) -> None:
+    def __init__(self, cfg: CleaningConfig, translate: Translate | None) -> None:
         import multiprocessing
 
         ctx = multiprocessing.get_context("fork")
-        self._queue = ctx.SimpleQueue()
-        self._process = ctx.Process(target=self._run, args=(fn, args), daemon=True)
+        self._texts, send = ctx.Pipe(duplex=False)
+        self._send = send
+        self._out = ctx.SimpleQueue()
+        self._process = ctx.Process(target=self._run, args=(cfg, translate), daemon=True)
         self._process.start()
 
-    def _run(self, fn: Any, args: tuple[Any, ...]) -> None:
+    def _run(self, cfg: CleaningConfig, translate: Translate | None) -> None:
+        from abot.data import cleaning as cl
         from abot.data.engine import die_with_parent
 
         die_with_parent()
         try:
-            self._queue.put((True, fn(*args)))
+            cl.is_english("warm up", cfg)  # loads the models
+            texts = self._texts.recv()
+            self._out.put((True, {k: cl.check_instruction(k[1], cfg, translate) for k in texts}))
         except BaseException as e:  # noqa: BLE001 - handed to the parent as it is
-            self._queue.put((False, e))
+            self._out.put((False, e))
 
-    def result(self) -> Any:
-        ok, value = self._queue.get()
-        self._process.join()
+    def check(self, texts: list[tuple[int, str]]) -> None:
+        self._send.send(texts)
+
+    def result(self) -> dict[tuple[int, str], InstructionVerdict]:
+        ok, value = self._out.get()
         if not ok:
             raise value
-        return value
+        return value  # type: ignore[no-any-return]
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            self._process.kill()
+        self._process.join()
 
 
 class _Progress:
@@ -239,15 +261,16 @@ class _Progress:
         return sum(f.stat().st_size for f in files)
 
     def _run(self) -> None:
-        from tqdm import tqdm
-
-        with tqdm(total=self.total, desc="converting", unit="ep", file=sys.stderr) as bar:
-            while not self._stop.wait(0.25):
-                bar.update(self._done() - bar.n)
-            bar.update(self._done() - bar.n)
+        # Its first write comes after the workers are forked (a lock held by this thread at a
+        # fork would stay held in the child).
+        while not self._stop.wait(0.25):
+            self._bar.update(self._done() - self._bar.n)
 
     def __enter__(self) -> _Progress:
         if self.show:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=self.total, desc="converting", unit="ep", file=sys.stderr)
             self._thread.start()
         return self
 
@@ -255,3 +278,5 @@ class _Progress:
         self._stop.set()
         if self.show:
             self._thread.join()
+            self._bar.update(self._done() - self._bar.n)
+            self._bar.close()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -142,6 +143,8 @@ def _member(
     numbers = _Statistics(stats, s.name, s.embodiment, np.asarray(s.spec.mask, dtype=bool))
     linked: set[tuple[str, int, int]] = set()
     files = 0  # re-encoded files written per camera so far
+    background = ThreadPoolExecutor(1)
+    pending: Future[None] | None = None
     for rank, episodes in zip(ranks, records, strict=True):
         staged = [e for e in episodes if e["rows"]]
         kept = [e for e in staged if e["kept"]]
@@ -176,7 +179,10 @@ def _member(
                 m |= {key + "chunk_index": chunk, key + "file_index": file,
                       key + "from_timestamp": start, key + "to_timestamp": end}  # fmt: skip
             meta.append(m)
-        writer.add(table, [e["frames"] for e in kept], meta)
+        # pyarrow writes without the GIL: the file grows while the next part is read.
+        if pending is not None:
+            pending.result()
+        pending = background.submit(writer.add, table, [e["frames"] for e in kept], meta)
         if plan.reencode is not None:
             chunk, file = divmod(files, u.CHUNKS_SIZE)
             for cam in p.cameras:
@@ -185,6 +191,9 @@ def _member(
                 )
                 _link(video_part(work, rank, cam.name), dst, copy=False)
             files += 1
+    if pending is not None:
+        pending.result()
+    background.shutdown()
     numbers.close()
     names = {c.key: c.name for c in p.cameras}
     for key, chunk, file in sorted(linked):

@@ -80,6 +80,13 @@ def read_info(root: Path) -> dict[str, Any]:
     return info
 
 
+def _read(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """A parquet file's columns (``ParquetFile``: ``read_table`` would import pyarrow.dataset,
+    a quarter of a second)."""
+    with pq.ParquetFile(path) as f:
+        return f.read(columns=columns)
+
+
 def _files(root: Path, sub: str) -> list[Path]:
     files = sorted((root / sub).glob("chunk-*/file-*.parquet"))
     if not files:
@@ -91,7 +98,7 @@ def read_columns(root: Path, columns: list[str]) -> pa.Table:
     """The given columns of every frame, in global ``index`` order (all data files)."""
     cols = list(dict.fromkeys([*columns, "index"]))
     try:
-        table = pa.concat_tables(pq.read_table(f, columns=cols) for f in _files(root, "data"))
+        table = pa.concat_tables(_read(f, cols) for f in _files(root, "data"))
     except (pa.ArrowInvalid, KeyError) as e:
         raise DatasetFormatError(f"{root}: cannot read columns {columns}: {e}") from e
     order = pc.sort_indices(table["index"])
@@ -103,7 +110,8 @@ def fixed_list(table: pa.Table, column: str, dtype: type = np.float64) -> np.nda
 
     lerobot writes fixed-size lists; its aggregation rewrites them as plain lists.
     """
-    col = table[column].combine_chunks()
+    col = table[column]
+    col = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
     n = len(col)
     if pa.types.is_fixed_size_list(col.type):
         values = col.flatten().to_numpy(zero_copy_only=False)
@@ -146,9 +154,12 @@ def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
     Raises:
         DatasetFormatError: unreadable files or a missing column (named).
     """
+    files = _files(root, "meta/episodes")
     try:
-        table = pa.concat_tables(pq.read_table(f) for f in _files(root, "meta/episodes"))
-    except (OSError, pa.ArrowInvalid) as e:
+        # Not lerobot's per-episode statistics (most of the columns).
+        names = [n for n in pq.read_schema(files[0]).names if not n.startswith("stats/")]
+        table = pa.concat_tables(_read(f, names) for f in files)
+    except (OSError, pa.ArrowInvalid, KeyError) as e:
         raise DatasetFormatError(f"{root}: unreadable meta/episodes ({e})") from e
     cols = table.to_pydict()
 
@@ -189,21 +200,35 @@ def read_episodes(root: Path, info: dict[str, Any]) -> Episodes:
 
 
 class EpisodeReader:
-    """Reads one episode's rows at a time. The current data file stays in memory, each column
-    read once (episodes are read in order, many per file)."""
+    """Reads one episode's rows at a time, for the episodes at positions ``[first, stop)``.
 
-    def __init__(self, root: Path, info: dict[str, Any], episodes: Episodes) -> None:
+    Of the current data file only the row groups that can hold those episodes' frames are read
+    (by the ``index`` column's statistics: lerobot's writer makes one row group per episode),
+    each column once, kept in memory while episodes are read in order.
+    """
+
+    def __init__(
+        self,
+        root: Path,
+        info: dict[str, Any],
+        episodes: Episodes,
+        first: int = 0,
+        stop: int | None = None,
+    ) -> None:
         from abot.data.video import VideoFrames
 
         self.root, self.info, self.episodes = root, info, episodes
+        self.first, self.stop = first, len(episodes.index) if stop is None else stop
         self.videos = VideoFrames()
         self._path: Path | None = None
-        self._columns: dict[str, pa.ChunkedArray] = {}
+        self._groups: list[int] | None = None
+        self._columns: dict[str, pa.Array] = {}
         self._rows: dict[int, np.ndarray] = {}  # episode index -> row positions in frame order
 
     def _load(self, path: Path, columns: list[str]) -> None:
         if path != self._path:
             self._path, self._columns = path, {}
+            self._groups = self._row_groups(path)
             ids = self._read(path, ["episode_index", "frame_index"])
             ep = ids["episode_index"].to_numpy()
             order = np.lexsort((ids["frame_index"].to_numpy(), ep))
@@ -212,16 +237,41 @@ class EpisodeReader:
         missing = [c for c in columns if c not in self._columns]
         if missing:
             table = self._read(path, missing)
-            self._columns.update({c: table[c] for c in missing})
+            self._columns.update({c: table[c].combine_chunks() for c in missing})
+
+    def _row_groups(self, path: Path) -> list[int] | None:
+        """The row groups of ``path`` whose ``index`` range meets this reader's episodes in it
+        (None: all, when the statistics are missing)."""
+        e = self.episodes
+        mine = [p for p in range(self.first, self.stop) if e.data_file[p] == path]
+        lo = min(int(e.start[p]) for p in mine)
+        hi = max(int(e.start[p] + e.length[p]) for p in mine)
+        try:
+            meta = pq.ParquetFile(path).metadata
+            col = meta.schema.names.index("index")
+        except (OSError, pa.ArrowInvalid, ValueError) as err:
+            raise DatasetFormatError(f"{path}: unreadable parquet file ({err})") from err
+        groups = []
+        for g in range(meta.num_row_groups):
+            st = meta.row_group(g).column(col).statistics
+            if st is None or not st.has_min_max:
+                return None
+            if st.max >= lo and st.min < hi:
+                groups.append(g)
+        return groups
 
     def _read(self, path: Path, columns: list[str]) -> pa.Table:
         try:
-            return pq.read_table(path, columns=columns)
+            if self._groups is None:
+                return _read(path, columns)
+            return pq.ParquetFile(path).read_row_groups(self._groups, columns=columns)
         except (OSError, pa.ArrowInvalid, KeyError) as e:
             raise DatasetFormatError(f"{path}: cannot read columns {columns}: {e}") from e
 
     def rows(self, pos: int, columns: list[str]) -> pa.Table:
         """The given columns of episode ``pos`` (its position in ``episodes``), in frame order."""
+        if not self.first <= pos < self.stop:
+            raise IndexError(f"episode position {pos} outside [{self.first}, {self.stop})")
         path = self.episodes.data_file[pos]
         self._load(path, columns)
         ep = int(self.episodes.index[pos])
@@ -231,12 +281,18 @@ class EpisodeReader:
                 f"{path}: episode {ep} has {len(rows)} rows, meta/episodes says "
                 f"{self.episodes.length[pos]}"
             )
+        if len(rows) and rows[-1] - rows[0] == len(rows) - 1 and (np.diff(rows) == 1).all():
+            return pa.table({c: self._columns[c].slice(rows[0], len(rows)) for c in columns})
         take = pa.array(rows)
         return pa.table({c: self._columns[c].take(take) for c in columns})
 
-    def images(self, pos: int, key: str, frames: np.ndarray) -> list[np.ndarray]:
+    def images(
+        self, pos: int, key: str, frames: np.ndarray, exact: bool = True
+    ) -> list[np.ndarray]:
         """Frames ``frames`` (positions within the episode) of camera ``key`` as (H, W, 3)
         uint8 arrays, from PNG bytes in the parquet rows or from the episode's video segment.
+        ``exact=False`` lets a video frame be the episode's nearest keyframe at or before it
+        (a sample, decoded alone: :meth:`abot.data.video.VideoFrames.near`).
 
         Raises:
             DatasetFormatError: a frame that cannot be decoded (or is missing from the video).
@@ -249,8 +305,11 @@ class EpisodeReader:
 
         stamps = fixed_list(self.rows(pos, ["timestamp"]), "timestamp")[:, 0]
         t0 = float(self.episodes.video_span[key][pos, 0])
+        path = self.episodes.video_file[key][pos]
         try:
-            return self.videos.frames(self.episodes.video_file[key][pos], t0 + stamps[frames])
+            if exact:
+                return self.videos.frames(path, t0 + stamps[frames])
+            return self.videos.near(path, t0 + stamps[frames], t0 + stamps[0])
         except VideoError as e:
             raise DatasetFormatError(
                 f"episode {self.episodes.index[pos]} of {key}: {e}"
@@ -270,7 +329,7 @@ def decode_png(data: bytes) -> np.ndarray:
 def read_tasks(root: Path) -> dict[int, str]:
     """task_index → task text, from ``meta/tasks.parquet``."""
     try:
-        table = pq.read_table(root / "meta" / "tasks.parquet")
+        table = _read(root / "meta" / "tasks.parquet")
     except (OSError, pa.ArrowInvalid) as e:
         raise DatasetFormatError(f"{root}: unreadable meta/tasks.parquet ({e})") from e
     if "task_index" not in table.column_names:

@@ -127,16 +127,20 @@ def make_plan(
     return Plan(tuple(plans), cfg, reencode, tuple(tasks), hook)
 
 
+def instructions(plan: Plan) -> list[tuple[int, str]]:
+    """Every instruction and subtask text, as (source index, raw text)."""
+    out = []
+    for p in plan.sources:
+        texts = set(p.task_text.values()) | {t for v in p.subtasks.values() for _, _, t in v}
+        out += [(p.index, t) for t in sorted(texts)]
+    return out
+
+
 def check_instructions(
     plan: Plan, translate: Translate | None = None
 ) -> dict[tuple[int, str], InstructionVerdict]:
     """The verdict on every instruction and subtask text, keyed by (source index, raw text)."""
-    verdicts = {}
-    for p in plan.sources:
-        texts = set(p.task_text.values()) | {t for v in p.subtasks.values() for _, _, t in v}
-        for t in sorted(texts):
-            verdicts[p.index, t] = cl.check_instruction(t, plan.cfg, translate)
-    return verdicts
+    return {k: cl.check_instruction(k[1], plan.cfg, translate) for k in instructions(plan)}
 
 
 def _reason(source: Source, error: Exception) -> str:

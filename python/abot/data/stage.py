@@ -58,7 +58,7 @@ def run_task(plan: Plan, rank: int, work: Path) -> None:
     rows_path, record_path = part_paths(work, rank)
     (work / PARTS).mkdir(parents=True, exist_ok=True)
     (work / PROGRESS).mkdir(exist_ok=True)
-    reader = EpisodeReader(p.source.root, p.info, p.episodes)
+    reader = EpisodeReader(p.source.root, p.info, p.episodes, first, stop)
     writers: dict[str, VideoWriter] = {}  # re-encoding: opened at the first kept episode
     tables, records = [], []
     with open(work / PROGRESS / f"{rank:05d}", "wb", buffering=0) as progress:
@@ -123,10 +123,10 @@ def _episode(
     if why is not None:
         dropped.append(cl.TIMESTAMP_MISMATCH)
         details.append(f"{cl.TIMESTAMP_MISMATCH}: {why}")
-    if not dropped:
+    if not dropped and p.cameras:
         at = cl.sample_positions(length, cfg)
         for cam in p.cameras:
-            found = cl.check_frames(reader.images(pos, cam.key, at), cfg)
+            found = cl.check_frames(reader.images(pos, cam.key, at, exact=False), cfg)
             if found is not None:
                 dropped.append(found[0])
                 details.append(f"{found[0]}: {cam.key}: {found[1]}")

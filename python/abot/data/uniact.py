@@ -157,7 +157,11 @@ class MemberWriter:
         c, f = divmod(self._file, CHUNKS_SIZE)
         path = self.root / DATA_PATH.format(chunk_index=c, file_index=f)
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._writer = pq.ParquetWriter(path, self.schema, compression="zstd")
+        # Snappy, as lerobot writes; no dictionaries: floats and image bytes rarely repeat, and
+        # trying costs a fifth of the write.
+        self._writer = pq.ParquetWriter(
+            path, self.schema, compression="snappy", use_dictionary=False
+        )
         self._bytes = 0.0
 
     def add(self, table: pa.Table, lengths: list[int], meta: list[dict[str, Any]]) -> None:

@@ -76,6 +76,28 @@ class VideoFrames:
             entry.container.close()
         self._open.clear()
 
+    def near(
+        self, path: str | Path, timestamps: Sequence[float], start: float
+    ) -> list[np.ndarray]:
+        """For each timestamp, the keyframe at or before it if that is not before ``start``
+        (the frame at it otherwise): one decode each, without the frames a predicted frame
+        depends on. For samples that need not be exact (the cleaning rules)."""
+        path = Path(path)
+        entry = self._get(path)
+        out = []
+        for t in np.asarray(timestamps, dtype=np.float64):
+            try:
+                entry.container.seek(max(int(t / entry.stream.time_base), 0),
+                                     stream=entry.stream, backward=True)  # fmt: skip
+                frame = next(entry.container.decode(entry.stream), None)
+            except Exception as e:  # av raises its own errors from FFmpeg
+                raise VideoError(f"{path}: cannot seek to {t:.4f} s ({e})") from e
+            if frame is None or not start - TOLERANCE_S <= frame.time <= t + TOLERANCE_S:
+                out.append(self.frames(path, [t])[0])
+            else:
+                out.append(frame.to_ndarray(format="rgb24"))
+        return out
+
     def frames(self, path: str | Path, timestamps: Sequence[float]) -> list[np.ndarray]:
         """The frames of ``path`` at ``timestamps`` (any order, repeats allowed).
 
