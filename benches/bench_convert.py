@@ -10,7 +10,8 @@ them takes most of an hour on 2 cores):
 - numbers: LIBERO-style, 1,000 episodes x 200 frames, no cameras.
 
 Each is converted by ``python -m abot convert`` in a fresh process (wall time of the command,
-imports included). The old converter (``abot`` at git revision ``--baseline``, with today's
+imports included; the median of ``--repeat`` runs, since a shared 2-core VM's speed moves by a
+third between runs). The old converter (``abot`` at git revision ``--baseline``, with today's
 ``abot_core``) would take hours on the full fixtures, so it converts the first episodes only
 (fixtures written with the same seed, so those episodes are the same). Sizes: the apparent
 bytes of every output file (hard-linked videos counted in full) against the source's.
@@ -26,7 +27,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 BASELINE = "6c74d5a"  # the last revision whose converter wrote through lerobot's writer
@@ -69,8 +70,11 @@ def run(src: Path, out: Path, env: dict[str, str]) -> float:
     t0 = time.perf_counter()
     subprocess.run(
         [sys.executable, "-m", "abot", "convert", str(src), "--out", str(out)],
-        env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        env=env,
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     return time.perf_counter() - t0
 
 
@@ -79,8 +83,9 @@ def baseline_env(rev: str, tmp: Path) -> dict[str, str]:
     repo = Path(__file__).resolve().parents[1]
     old = tmp / "baseline"
     old.mkdir()
-    archive = subprocess.run(["git", "-C", str(repo), "archive", rev, "python/abot"],
-                             check=True, capture_output=True).stdout  # fmt: skip
+    archive = subprocess.run(
+        ["git", "-C", str(repo), "archive", rev, "python/abot"], check=True, capture_output=True
+    ).stdout
     subprocess.run(["tar", "-x", "-C", str(old)], input=archive, check=True)
     return {**os.environ, "PYTHONPATH": str(old / "python"), "HF_HUB_OFFLINE": "1"}
 
@@ -89,6 +94,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--fixtures", type=Path, default=Path(tempfile.gettempdir()) / "abot-bench")
     parser.add_argument("--baseline", default=BASELINE, help="git revision of the old converter")
+    parser.add_argument("--repeat", type=int, default=3, help="runs of the new converter")
     args = parser.parse_args()
     args.fixtures.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="abot-bench-convert-"))
@@ -97,27 +103,38 @@ def main() -> None:
     rows = []
     try:
         for name, (episodes, length, cam, old_episodes) in FIXTURES.items():
-            for who, n, e in (("abot convert", episodes, env),
-                              (f"previous converter ({args.baseline})", old_episodes, old_env)):  # fmt: skip
+            for who, n, e, repeat in (
+                ("abot convert", episodes, env, args.repeat),
+                ("previous converter", old_episodes, old_env, 1),
+            ):
                 root = fixture(args.fixtures, name, n)
                 src = source_file(tmp, root, bool(cam))
                 out = tmp / f"out-{name}-{n}"
-                seconds = run(src, out, e)
+                times = sorted(run(src, out, e) for _ in range(repeat))
+                seconds = times[len(times) // 2]
                 frames = n * length
-                rows.append((name, who, frames, seconds, size(out) / size(root)))
-                print(f"{name:8} {who:32} {frames:7} frames {seconds:7.1f} s "
-                      f"{frames / seconds:9,.0f} frames/s  output/source {rows[-1][4]:.3f}",
-                      file=sys.stderr)  # fmt: skip
+                rows.append((name, who, frames, times, size(out) / size(root)))
+                print(
+                    f"{name:8} {who:20} {frames:7} frames {seconds:7.1f} s "
+                    f"{frames / seconds:9,.0f} frames/s  output/source {rows[-1][4]:.3f}",
+                    file=sys.stderr,
+                )
                 shutil.rmtree(out)
     finally:
         shutil.rmtree(tmp)
-    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    now = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"\n{now}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores\n")
-    print("| fixture | converter | frames | wall time (s) | frames/s | output / source bytes |")
-    print("|---|---|---|---|---|---|")
-    for name, who, frames, seconds, ratio in rows:
-        print(f"| {name} | {who} | {frames:,} | {seconds:.1f} | {frames / seconds:,.0f} "
-              f"| {ratio:.3f} |")  # fmt: skip
+    print(
+        "| fixture | converter | frames | wall time, s (runs) | frames/s (median) "
+        "| output / source bytes |\n|---|---|---|---|---|---|"
+    )
+    for name, who, frames, times, ratio in rows:
+        median = times[len(times) // 2]
+        runs = ", ".join(f"{t:.1f}" for t in times)
+        print(
+            f"| {name} | {who} | {frames:,} | {median:.1f} ({runs}) | {frames / median:,.0f} "
+            f"| {ratio:.3f} |"
+        )
 
 
 if __name__ == "__main__":

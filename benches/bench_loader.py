@@ -28,7 +28,7 @@ import sys
 import tempfile
 import threading
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -78,10 +78,14 @@ def measure(kind: str, root: str, workers: int, batches: int, extra: dict) -> di
             from torchvision.transforms import Resize
 
             kw = {"video_backend": "pyav", "image_transforms": Resize((224, 224))}
-        ds = LeRobotDataset("bench/x", root=root, tolerance_s=1e-4,
-                            delta_timestamps={"action": [i / 20 for i in range(H)]}, **kw)  # fmt: skip
-        loader = DataLoader(ds, BATCH, sampler=RandomSampler(ds, generator=g),
-                            num_workers=workers)  # fmt: skip
+        ds = LeRobotDataset(
+            "bench/x",
+            root=root,
+            tolerance_s=1e-4,
+            delta_timestamps={"action": [i / 20 for i in range(H)]},
+            **kw,
+        )
+        loader = DataLoader(ds, BATCH, sampler=RandomSampler(ds, generator=g), num_workers=workers)
     else:
         from abot.data.loader import RawDataset, UniActDataset, make_loader
 
@@ -89,8 +93,13 @@ def measure(kind: str, root: str, workers: int, batches: int, extra: dict) -> di
             ds = RawDataset(root, H, images=extra["images"])
         else:
             ds = UniActDataset(root, H, image_size=extra.get("image_size"))
-        loader = make_loader(ds, BATCH, sampler=RandomSampler(ds, generator=g),
-                             num_workers=workers, persistent_workers=True)  # fmt: skip
+        loader = make_loader(
+            ds,
+            BATCH,
+            sampler=RandomSampler(ds, generator=g),
+            num_workers=workers,
+            persistent_workers=True,
+        )
     it = iter(loader)
     next(it)  # warm-up: worker start-up and first decodes
     t0 = time.perf_counter()
@@ -109,12 +118,13 @@ def measure(kind: str, root: str, workers: int, batches: int, extra: dict) -> di
 
 def child(kind: str, root: Path, workers: int, batches: int, **extra: object) -> dict:
     code = (
-        "import json, sys; sys.path.insert(0, {here!r}); import bench_loader as b; "
-        "print(json.dumps(b.measure({kind!r}, {root!r}, {workers}, {batches}, {extra!r})))"
-    ).format(here=str(Path(__file__).parent), kind=kind, root=str(root), workers=workers,
-             batches=batches, extra=extra)  # fmt: skip
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
-                         text=True).stdout  # fmt: skip
+        f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+        "import bench_loader as b; "
+        f"print(json.dumps(b.measure({kind!r}, {str(root)!r}, {workers}, {batches}, {extra!r})))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -127,8 +137,9 @@ def png_rows(tmp: Path) -> list[tuple]:
     for label, cams in (("numbers only", ()), ("one 64x64 PNG image", ("image",))):
         root = write_libero(tmp / f"src{len(cams)}", 40, 100, 64, cameras=cams)
         src = Source.from_preset("libero", root)
-        src = Source(**{**src.__dict__,
-                        "cameras": {f"observation.images.{c}": "main" for c in cams}})  # fmt: skip
+        src = Source(
+            **{**src.__dict__, "cameras": {f"observation.images.{c}": "main" for c in cams}}
+        )
         convert([src], tmp / f"out{len(cams)}", progress=False)
         images = [f"observation.images.{c}" for c in cams]
         for workers in (0, 2):
@@ -146,8 +157,19 @@ def video_rows(fixtures: Path, tmp: Path) -> list[tuple]:
 
     root = fixture(fixtures, "video", 200)
     out = tmp / "video-mix"
-    subprocess.run([sys.executable, "-m", "abot", "convert", str(source_file(tmp, root, True)),
-                    "--out", str(out)], check=True, capture_output=True)  # fmt: skip
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "abot",
+            "convert",
+            str(source_file(tmp, root, True)),
+            "--out",
+            str(out),
+        ],
+        check=True,
+        capture_output=True,
+    )
     member = out / "datasets" / root.name
     rows = []
     for workers in (0, 2):
@@ -169,19 +191,26 @@ def main() -> None:
         video = video_rows(args.fixtures, tmp)
     finally:
         shutil.rmtree(tmp)
-    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    now = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     print(f"\n{now}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
 
     def cell(r: dict) -> str:
         return f"{r['items_s']:,.0f} ({r['peak_mb']:,.0f} MB)"
 
     if png:
-        print("\n| fixture | workers | LeRobotDataset | ours, raw mode | ours, UniACT "
-              "| raw / lerobot | UniACT / lerobot |\n|---|---|---|---|---|---|---|")
+        print(
+            "\n| fixture | workers | LeRobotDataset | ours, raw mode | ours, UniACT "
+            "| raw / lerobot | UniACT / lerobot |\n|---|---|---|---|---|---|---|"
+        )
         for label, w, p, r, u in png:
-            print(f"| {label} | {w} | {cell(p)} | {cell(r)} | {cell(u)} "
-                  f"| {r['items_s'] / p['items_s']:,.0f}x | {u['items_s'] / p['items_s']:,.0f}x |")
-    print("\n| fixture | workers | LeRobotDataset (pyav) | UniActDataset | ratio |\n|---|---|---|---|---|")
+            print(
+                f"| {label} | {w} | {cell(p)} | {cell(r)} | {cell(u)} "
+                f"| {r['items_s'] / p['items_s']:,.0f}x | {u['items_s'] / p['items_s']:,.0f}x |"
+            )
+    print(
+        "\n| fixture | workers | LeRobotDataset (pyav) | UniActDataset | ratio |"
+        "\n|---|---|---|---|---|"
+    )
     for label, w, p, u in video:
         print(f"| {label} | {w} | {cell(p)} | {cell(u)} | {u['items_s'] / p['items_s']:.1f}x |")
     print("\nitems/s (peak resident memory of the loader's processes)")

@@ -8,11 +8,11 @@ import sys
 import textwrap
 
 import pytest
+from test_convert import same_output
 
 from abot.cli import main
 from abot.data.convert import convert
 from abot.data.source import Source
-from test_convert import same_output
 
 SBATCH = """\
 #!{python}
@@ -66,8 +66,10 @@ def test_a_slurm_conversion_equals_a_local_one(tmp_path, fake_slurm, libero_root
 
     src = Source.from_preset("libero", libero_root)
     out = tmp_path / "out"
-    assert convert([src], out, episodes_per_task=2, slurm=Slurm(partition="cpu"),
-                   progress=False) is None  # fmt: skip
+    assert (
+        convert([src], out, episodes_per_task=2, slurm=Slurm(partition="cpu"), progress=False)
+        is None
+    )
     jobs = fake_slurm.read_text().splitlines()
     assert len(jobs) == 4  # the tasks, their stats merge, the final step, its stats merge
     assert "--dependency=afterok:1" in jobs[2]  # the final step waits for every task
@@ -79,8 +81,16 @@ def test_a_slurm_conversion_equals_a_local_one(tmp_path, fake_slurm, libero_root
     convert([src], local, workers=1, progress=False)
     same_output(out, local)
     # The command line: submitted, then done (the stand-in runs the jobs at once).
-    args = ["convert", f"libero:{libero_root}", "--out", str(tmp_path / "cli"),
-            "--slurm-partition", "cpu", "--slurm-time", "0:30:00"]  # fmt: skip
+    args = [
+        "convert",
+        f"libero:{libero_root}",
+        "--out",
+        str(tmp_path / "cli"),
+        "--slurm-partition",
+        "cpu",
+        "--slurm-time",
+        "0:30:00",
+    ]
     assert main(args) == 0
     assert "submitted 1 tasks" in capsys.readouterr().err
     same_output(tmp_path / "cli", local)

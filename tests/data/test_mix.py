@@ -21,11 +21,13 @@ from abot.data.stats import load_stats
 def three(tmp_path_factory):
     base = tmp_path_factory.mktemp("three")
     png = write_libero(base / "png", episodes=4, length=20, size=32, fps=20)
-    vid = write_libero(base / "vid", episodes=3, length=15, size=48, fps=10, videos=True,
-                       seed=1)  # fmt: skip
+    vid = write_libero(base / "vid", episodes=3, length=15, size=48, fps=10, videos=True, seed=1)
     alo = write_aloha(base / "alo", episodes=2, length=25, size=24)
-    sources = [Source.from_preset("libero", png), Source.from_preset("libero", vid),
-               Source.from_preset("aloha", alo)]  # fmt: skip
+    sources = [
+        Source.from_preset("libero", png),
+        Source.from_preset("libero", vid),
+        Source.from_preset("aloha", alo),
+    ]
     out = base / "mix"
     convert(sources, out, workers=2, progress=False)
     return out, (png, vid, alo)
@@ -36,7 +38,10 @@ def test_each_source_keeps_its_rate_shape_and_storage(three):
     out, (png, vid, alo) = three
     meta = json.loads((out / "meta" / "abot_sources.json").read_text())
     assert [(d["name"], d["fps"]) for d in meta["datasets"]] == [
-        ("png", 20.0), ("vid", 10.0), ("alo", 50.0)]  # fmt: skip
+        ("png", 20.0),
+        ("vid", 10.0),
+        ("alo", 50.0),
+    ]
     feats = {n: read_info(out / "datasets" / n)["features"] for n in ("png", "vid", "alo")}
     assert feats["png"]["observation.images.main"]["dtype"] == "image"
     assert feats["vid"]["observation.images.main"]["dtype"] == "video"
@@ -45,18 +50,24 @@ def test_each_source_keeps_its_rate_shape_and_storage(three):
     assert "observation.images.wrist" not in feats["alo"]
     videos = sorted((out / "datasets" / "vid" / "videos").rglob("*.mp4"))
     assert [f.read_bytes() for f in videos] == [
-        f.read_bytes() for f in sorted((vid / "videos").rglob("*.mp4"))]  # fmt: skip
+        f.read_bytes() for f in sorted((vid / "videos").rglob("*.mp4"))
+    ]
 
 
 @pytest.mark.filterwarnings("ignore:The video decoding and encoding capabilities:UserWarning")
 def test_the_loader_serves_every_camera_at_one_size(three):
     out, _ = three
-    with pytest.raises(ValueError, match=r"camera 'main' is stored at different sizes .*"
-                                         r"give image_size"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"camera 'main' is stored at different sizes .*"
+        r"give image_size",
+    ):
         UniActDataset(out)
     ds = UniActDataset(out, image_size=32)
-    native = {d: UniActDataset(out, cameras=["main"], image_size=s)
-              for d, s in ((0, 32), (1, 48), (2, 24))}  # fmt: skip
+    native = {
+        d: UniActDataset(out, cameras=["main"], image_size=s)
+        for d, s in ((0, 32), (1, 48), (2, 24))
+    }
     assert len(ds) == 4 * 20 + 3 * 15 + 2 * 25
     idx = [0, 85, 90, 124, 125, len(ds) - 1]  # every dataset, episode ends included
     batch = ds.get_batch(idx)
@@ -97,10 +108,29 @@ def test_a_policy_trains_on_the_mix(three, tmp_path, capsys):
     from abot.cli import main
 
     out, _ = three
-    args = ["train", "--data", str(out), "--out", str(tmp_path / "run"), "--set", "size=tiny",
-            "--set", "batch_size=8", "--set", "k_draws=1", "--set", "val_frames=16",
-            "--set", "progress=false", "--set", "max_steps=3", "--set", "image_size=32",
-            "--set", "workers=2"]  # fmt: skip
+    args = [
+        "train",
+        "--data",
+        str(out),
+        "--out",
+        str(tmp_path / "run"),
+        "--set",
+        "size=tiny",
+        "--set",
+        "batch_size=8",
+        "--set",
+        "k_draws=1",
+        "--set",
+        "val_frames=16",
+        "--set",
+        "progress=false",
+        "--set",
+        "max_steps=3",
+        "--set",
+        "image_size=32",
+        "--set",
+        "workers=2",
+    ]
     assert main(args) == 0
     assert "step_0000003" in capsys.readouterr().out
     rows = [json.loads(r) for r in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

@@ -122,8 +122,11 @@ def convert(
                 partial, out, len(plan.tasks), slurm, copy_videos, translate, logs
             )
             if progress:
-                print(f"submitted {len(plan.tasks)} tasks; {out} appears when Slurm job {job} "
-                      f"has run (logs: {logs})", file=sys.stderr)  # fmt: skip
+                print(
+                    f"submitted {len(plan.tasks)} tasks; {out} appears when Slurm job {job} "
+                    f"has run (logs: {logs})",
+                    file=sys.stderr,
+                )
             return None
         assert checker is not None
         checker.check(instructions(plan))

@@ -116,9 +116,12 @@ def run_local(work: Path, tasks: int, workers: int) -> None:
         # while in use, is never imported by a conversion. (Forkserver and spawn would import
         # the main module again, which fails for a script read from stdin.)
         _Local(
-            [StageStep(work, quiet=True)], tasks=tasks, workers=max(1, min(workers, tasks)),
-            logging_dir=str(work / "engine"), start_method="fork",
-        ).run()  # fmt: skip
+            [StageStep(work, quiet=True)],
+            tasks=tasks,
+            workers=max(1, min(workers, tasks)),
+            logging_dir=str(work / "engine"),
+            start_method="fork",
+        ).run()
     finally:
         logger.enable("datatrove")
 
@@ -151,9 +154,14 @@ class Slurm:
 
 
 def submit_slurm(
-    work: Path, out: Path, tasks: int, slurm: Slurm, copy_videos: bool, translate: Any,
+    work: Path,
+    out: Path,
+    tasks: int,
+    slurm: Slurm,
+    copy_videos: bool,
+    translate: Any,
     logs: Path,
-) -> str:  # fmt: skip
+) -> str:
     """Submits the tasks as a job array and the final step as a job that waits for it;
     returns the final job's id. datatrove's logs go to ``logs``."""
     from datatrove.executor.slurm import SlurmPipelineExecutor
@@ -162,19 +170,33 @@ def submit_slurm(
     if env is None and sys.prefix != sys.base_prefix:
         env = f"source {Path(sys.prefix) / 'bin' / 'activate'}"
     common: dict[str, Any] = {
-        "time": slurm.time, "partition": slurm.partition, "env_command": env,
-        "mem_per_cpu_gb": slurm.mem_per_cpu_gb, "sbatch_args": dict(slurm.sbatch_args),
-        "requeue": False, "qos": "",
-    }  # fmt: skip
+        "time": slurm.time,
+        "partition": slurm.partition,
+        "env_command": env,
+        "mem_per_cpu_gb": slurm.mem_per_cpu_gb,
+        "sbatch_args": dict(slurm.sbatch_args),
+        "requeue": False,
+        "qos": "",
+    }
     stage = SlurmPipelineExecutor(
-        [StageStep(work)], tasks=tasks, workers=slurm.max_parallel,
-        cpus_per_task=slurm.cpus_per_task, job_name=slurm.job_name,
-        logging_dir=str(logs / "tasks"), slurm_logs_folder=str(logs / "slurm"), **common,
-    )  # fmt: skip
+        [StageStep(work)],
+        tasks=tasks,
+        workers=slurm.max_parallel,
+        cpus_per_task=slurm.cpus_per_task,
+        job_name=slurm.job_name,
+        logging_dir=str(logs / "tasks"),
+        slurm_logs_folder=str(logs / "slurm"),
+        **common,
+    )
     final = SlurmPipelineExecutor(
-        [FinalizeStep(work, out, copy_videos, translate)], tasks=1, depends=stage, cpus_per_task=1,
-        job_name=f"{slurm.job_name}-finalize", logging_dir=str(logs / "finalize"),
-        slurm_logs_folder=str(logs / "slurm"), **common,
-    )  # fmt: skip
+        [FinalizeStep(work, out, copy_videos, translate)],
+        tasks=1,
+        depends=stage,
+        cpus_per_task=1,
+        job_name=f"{slurm.job_name}-finalize",
+        logging_dir=str(logs / "finalize"),
+        slurm_logs_folder=str(logs / "slurm"),
+        **common,
+    )
     final.run()
     return str(final.job_id)

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from abot.data import uniact as u
 from abot.data import cleaning as cl
+from abot.data import uniact as u
 from abot.data.cleaning import InstructionVerdict, Report
 from abot.data.lerobot_io import fixed_list
 from abot.data.plan import Plan, SourcePlan
@@ -29,7 +29,6 @@ from abot.data.stage import part_paths, video_part
 from abot.data.stats import QUANTILES, GroupStats
 from abot.data.video import stream_info
 from abot_core.codec import NormStats
-
 
 # Rows per statistics update.
 STATS_ROWS = 1 << 16
@@ -132,8 +131,9 @@ def _member(
     for rec in (e for episodes in records for e in episodes):
         rec["rows"] = rec["kept"]  # the part holds its rows
         _instructions(p, rec, verdicts, subtasks)
-        report.add(s.name, rec["episode"], rec["frames"], rec["dropped"], rec["refined"],
-                   rec["details"])  # fmt: skip
+        report.add(
+            s.name, rec["episode"], rec["frames"], rec["dropped"], rec["refined"], rec["details"]
+        )
     if not any(e["kept"] for episodes in records for e in episodes):
         return 0
     features = u.member_features(
@@ -142,8 +142,39 @@ def _member(
     writer = u.MemberWriter(root, features, p.info["fps"], p.info.get("robot_type"))
     numbers = _Statistics(stats, s.name, s.embodiment, np.asarray(s.spec.mask, dtype=bool))
     linked: set[tuple[str, int, int]] = set()
+    with ThreadPoolExecutor(1) as background:  # the writer, one part behind
+        _parts(
+            plan, p, work, root, ranks, records, member_task, numbers, writer, linked, background
+        )
+    numbers.close()
+    names = {c.key: c.name for c in p.cameras}
+    for key, chunk, file in sorted(linked):
+        src = s.root / p.info["video_path"].format(
+            video_key=key, chunk_index=chunk, file_index=file
+        )
+        dst = root / u.VIDEO_PATH.format(
+            video_key=u.IMAGE_PREFIX + names[key], chunk_index=chunk, file_index=file
+        )
+        _link(src, dst, copy_videos)
+    writer.close(list(tasks), {k: v.to_dict() for k, v in numbers.plain.items()})
+    return writer.frames
+
+
+def _parts(
+    plan: Plan,
+    p: SourcePlan,
+    work: Path,
+    root: Path,
+    ranks: list[int],
+    records: list[list[dict[str, Any]]],
+    member_task: np.ndarray,
+    numbers: _Statistics,
+    writer: u.MemberWriter,
+    linked: set[tuple[str, int, int]],
+    background: ThreadPoolExecutor,
+) -> None:
+    """Streams the tasks' parts of one source into its member, in order."""
     files = 0  # re-encoded files written per camera so far
-    background = ThreadPoolExecutor(1)
     pending: Future[None] | None = None
     for rank, episodes in zip(ranks, records, strict=True):
         staged = [e for e in episodes if e["rows"]]
@@ -176,8 +207,12 @@ def _member(
                 else:
                     chunk, file, start, end = span
                     linked.add((cam.key, chunk, file))
-                m |= {key + "chunk_index": chunk, key + "file_index": file,
-                      key + "from_timestamp": start, key + "to_timestamp": end}  # fmt: skip
+                m |= {
+                    key + "chunk_index": chunk,
+                    key + "file_index": file,
+                    key + "from_timestamp": start,
+                    key + "to_timestamp": end,
+                }
             meta.append(m)
         # pyarrow writes without the GIL: the file grows while the next part is read.
         if pending is not None:
@@ -193,19 +228,6 @@ def _member(
             files += 1
     if pending is not None:
         pending.result()
-    background.shutdown()
-    numbers.close()
-    names = {c.key: c.name for c in p.cameras}
-    for key, chunk, file in sorted(linked):
-        src = s.root / p.info["video_path"].format(
-            video_key=key, chunk_index=chunk, file_index=file
-        )
-        dst = root / u.VIDEO_PATH.format(
-            video_key=u.IMAGE_PREFIX + names[key], chunk_index=chunk, file_index=file
-        )
-        _link(src, dst, copy_videos)
-    writer.close(list(tasks), {k: v.to_dict() for k, v in numbers.plain.items()})
-    return writer.frames
 
 
 def _instructions(
@@ -275,8 +297,12 @@ def _feature(plan: Plan, cam: Any, work: Path, ranks: list[int]) -> dict[str, An
         return dict(cam.feature)
     done = next(v for r in ranks if (v := video_part(work, r, cam.name)).is_file())
     size = plan.reencode.size
-    return {"dtype": "video", "shape": [size, size, 3], "names": ["height", "width", "channel"],
-            "info": stream_info(done)}  # fmt: skip
+    return {
+        "dtype": "video",
+        "shape": [size, size, 3],
+        "names": ["height", "width", "channel"],
+        "info": stream_info(done),
+    }
 
 
 def _link(src: Path, dst: Path, copy: bool) -> None:

@@ -311,9 +311,7 @@ class EpisodeReader:
                 return self.videos.frames(path, t0 + stamps[frames])
             return self.videos.near(path, t0 + stamps[frames], t0 + stamps[0])
         except VideoError as e:
-            raise DatasetFormatError(
-                f"episode {self.episodes.index[pos]} of {key}: {e}"
-            ) from e
+            raise DatasetFormatError(f"episode {self.episodes.index[pos]} of {key}: {e}") from e
 
 
 def decode_png(data: bytes) -> np.ndarray:

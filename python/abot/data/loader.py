@@ -88,8 +88,14 @@ class _Images:
 class _Video:
     """One video camera of one member: each frame's file and time in it."""
 
-    def __init__(self, key: str, episodes: Any, episode: np.ndarray, timestamp: np.ndarray,
-                 decoder: VideoFrames) -> None:  # fmt: skip
+    def __init__(
+        self,
+        key: str,
+        episodes: Any,
+        episode: np.ndarray,
+        timestamp: np.ndarray,
+        decoder: VideoFrames,
+    ) -> None:
         files = episodes.video_file[key]  # per member episode
         self.paths = sorted(set(files))
         ids = {f: i for i, f in enumerate(self.paths)}
@@ -102,8 +108,9 @@ class _Video:
         files = self.file[idx]
         for f in np.unique(files):
             at = np.flatnonzero(files == f)
-            for i, img in zip(at, self.decoder.frames(self.paths[f], self.time[idx[at]]),
-                              strict=True):  # fmt: skip
+            for i, img in zip(
+                at, self.decoder.frames(self.paths[f], self.time[idx[at]]), strict=True
+            ):
                 out[i] = img
         return out
 
@@ -112,8 +119,9 @@ class _Camera:
     """One UniACT camera across the mix: per dataset its frames (or None: the dataset lacks
     it), served at ``size`` x ``size`` (None: as stored, which must then agree)."""
 
-    def __init__(self, sources: list[Any], shapes: list[tuple[int, int] | None],
-                 size: int | None) -> None:  # fmt: skip
+    def __init__(
+        self, sources: list[Any], shapes: list[tuple[int, int] | None], size: int | None
+    ) -> None:
         self.sources, self.size = sources, size
         known = {s for s in shapes if s is not None}
         self.shape = (size, size) if size else (known.pop() if known else (0, 0))
@@ -179,25 +187,37 @@ class UniActDataset(Dataset):
         entries = self.meta["datasets"]
         embodiments = list(self.meta["embodiments"])
         self.decoder = VideoFrames(max_open=64)
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in (
-            "action", "state", "mask", "subtask", "task", "episode", "native")}  # fmt: skip
+        parts: dict[str, list[np.ndarray]] = {
+            k: [] for k in ("action", "state", "mask", "subtask", "task", "episode", "native")
+        }
         self.tasks: dict[int, str] = {}
         per_camera: dict[str, list[Any]] = {c: [] for c in self.cameras}
         shapes: dict[str, list[tuple[int, int] | None]] = {c: [] for c in self.cameras}
         sizes = []
         episodes = 0
-        for d, entry in enumerate(entries):
+        for entry in entries:
             member = self.root / entry["path"]
             info = read_info(member)
             local = {name: key for key, name in entry["cameras"].items()}
-            png = [c for c in self.cameras if c in local
-                   and info["features"][names.IMAGE_PREFIX + c]["dtype"] == "image"]  # fmt: skip
-            table = read_columns(member, [
-                names.ACTION, names.STATE, names.ACTION_MASK, names.SUBTASK_INDEX,
-                "episode_index", "task_index", "timestamp",
-                *([names.NATIVE_STATE] if native_state else []),
-                *(names.IMAGE_PREFIX + c for c in png),
-            ])  # fmt: skip
+            png = [
+                c
+                for c in self.cameras
+                if c in local and info["features"][names.IMAGE_PREFIX + c]["dtype"] == "image"
+            ]
+            table = read_columns(
+                member,
+                [
+                    names.ACTION,
+                    names.STATE,
+                    names.ACTION_MASK,
+                    names.SUBTASK_INDEX,
+                    "episode_index",
+                    "task_index",
+                    "timestamp",
+                    *([names.NATIVE_STATE] if native_state else []),
+                    *(names.IMAGE_PREFIX + c for c in png),
+                ],
+            )
             episode = fixed_list(table, "episode_index", np.int64)[:, 0]
             tasks = read_tasks(member)
             offset = len(self.tasks)
@@ -246,8 +266,10 @@ class UniActDataset(Dataset):
         self.dataset = np.repeat(np.arange(len(sizes)), [n for n, _ in sizes])
         self.embodiment = np.repeat([e for _, e in sizes], [n for n, _ in sizes]).astype(np.int64)
         self.local = np.concatenate([np.arange(n) for n, _ in sizes]).astype(np.int64)
-        present = np.array([[per_camera[c][d] is not None for c in self.cameras]
-                            for d in range(len(sizes))], dtype=bool).reshape(len(sizes), -1)  # fmt: skip
+        present = np.array(
+            [[per_camera[c][d] is not None for c in self.cameras] for d in range(len(sizes))],
+            dtype=bool,
+        ).reshape(len(sizes), -1)
         self.camera_mask = present[self.dataset]
         self.native: np.ndarray | None = None
         if native_state:
@@ -306,9 +328,11 @@ class UniActDataset(Dataset):
             rows = dataset_ids == d
             m = self.mask[self.dataset == d][0]
             out[rows] = unnormalize(
-                np.asarray(x[rows], dtype=np.float64), self.groups[int(d)]["action"],
-                mode=self.mode, mask=m,
-            )  # fmt: skip
+                np.asarray(x[rows], dtype=np.float64),
+                self.groups[int(d)]["action"],
+                mode=self.mode,
+                mask=m,
+            )
         return out
 
     def _chunks(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -157,9 +157,17 @@ def _source_plan(index: int, source: Source, cfg: CleaningConfig) -> SourcePlan:
     feats = info["features"]
     cameras = tuple(Camera(k, name, dict(feats[k])) for k, name in source.cameras.items())
     return SourcePlan(
-        index, source, info, episodes, outlier, median, own, subtasks, read_tasks(source.root),
+        index,
+        source,
+        info,
+        episodes,
+        outlier,
+        median,
+        own,
+        subtasks,
+        read_tasks(source.root),
         cameras,
-    )  # fmt: skip
+    )
 
 
 def _read_subtasks(source: Source, episodes: Episodes) -> dict[int, list[tuple[int, int, str]]]:

@@ -140,9 +140,14 @@ def _episode(
     excluded = any(k in p.info["features"] for k in s.exclude_cameras)
     refined = [cl.EXCLUDED_CAMERA] if excluded else []
     record: dict[str, Any] = {
-        "episode": ep, "frames": length, "kept": not dropped, "dropped": dropped,
-        "refined": refined, "details": details, "tasks": sorted(set(task_index.tolist())),
-    }  # fmt: skip
+        "episode": ep,
+        "frames": length,
+        "kept": not dropped,
+        "dropped": dropped,
+        "refined": refined,
+        "details": details,
+        "tasks": sorted(set(task_index.tolist())),
+    }
     if dropped:
         return record, None
     columns: dict[str, pa.Array] = {
@@ -188,9 +193,11 @@ def _reencode(
         if w is None:
             path = video_part(work, rank, cam.name)
             w = writers[cam.name] = VideoWriter(
-                path.with_name(path.name + ".tmp.mp4"), p.fps, plan.reencode.size,
+                path.with_name(path.name + ".tmp.mp4"),
+                p.fps,
+                plan.reencode.size,
                 plan.reencode.codec,
-            )  # fmt: skip
+            )
         frames = reader.images(pos, cam.key, np.arange(length))
         record["videos"][cam.name] = [w.frames / p.fps, (w.frames + length) / p.fps]
         w.add(resize(np.stack(frames), w.size))

@@ -77,6 +77,7 @@ def member_features(
 ) -> dict[str, dict[str, Any]]:
     """lerobot's ``features`` of a member. ``cameras``: UniACT name → the feature entry
     (dtype "video" or "image", shape, and for videos lerobot's ``info``)."""
+
     def vec(dtype: str, n: int) -> dict[str, Any]:
         return {"dtype": dtype, "shape": [n], "names": None}
 
@@ -113,8 +114,11 @@ def arrow_schema(features: dict[str, dict[str, Any]]) -> pa.Schema:
         else:
             n = int(f["shape"][0])
             fields.append(pa.field(key, pa.list_(_ARROW[f["dtype"]], n)))
-            hf[key] = {"feature": {"dtype": f["dtype"], "_type": "Value"}, "length": n,
-                       "_type": "List"}  # fmt: skip
+            hf[key] = {
+                "feature": {"dtype": f["dtype"], "_type": "Value"},
+                "length": n,
+                "_type": "List",
+            }
     meta = {b"huggingface": json.dumps({"info": {"features": hf}}).encode()}
     return pa.schema(fields, metadata=meta)
 
@@ -245,21 +249,40 @@ def _write_tasks(path: Path, tasks: list[str]) -> None:
     """``meta/tasks.parquet`` as lerobot writes it (pandas: the task text is the index)."""
     pandas = {
         "index_columns": ["__index_level_0__"],
-        "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
-                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
         "columns": [
-            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-             "numpy_type": "int64", "metadata": None},
-            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode",
-             "numpy_type": "object", "metadata": None},
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": None,
+                "field_name": "__index_level_0__",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
         ],
         "attributes": {},
         "creator": {"library": "pyarrow", "version": pa.__version__},
-    }  # fmt: skip
+    }
     table = pa.table(
-        {"task_index": pa.array(range(len(tasks)), pa.int64()),
-         "__index_level_0__": pa.array(tasks, pa.large_string())},
-    ).replace_schema_metadata({b"pandas": json.dumps(pandas).encode()})  # fmt: skip
+        {
+            "task_index": pa.array(range(len(tasks)), pa.int64()),
+            "__index_level_0__": pa.array(tasks, pa.large_string()),
+        },
+    ).replace_schema_metadata({b"pandas": json.dumps(pandas).encode()})
     pq.write_table(table, path)
 
 

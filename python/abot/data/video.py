@@ -76,9 +76,7 @@ class VideoFrames:
             entry.container.close()
         self._open.clear()
 
-    def near(
-        self, path: str | Path, timestamps: Sequence[float], start: float
-    ) -> list[np.ndarray]:
+    def near(self, path: str | Path, timestamps: Sequence[float], start: float) -> list[np.ndarray]:
         """For each timestamp, the keyframe at or before it if that is not before ``start``
         (the frame at it otherwise): one decode each, without the frames a predicted frame
         depends on. For samples that need not be exact (the cleaning rules)."""
