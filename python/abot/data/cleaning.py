@@ -77,10 +77,12 @@ class CleaningConfig:
     min_sharpness: float = 10.0
     # Episodes with more than this share of blurred sampled frames are dropped.
     max_blur_fraction: float = 0.5
-    # Frames sampled per episode and camera for the image rules (evenly spaced; from a video,
-    # each is the nearest keyframe at or before its place in the episode, which decodes alone):
-    # each costs a decode, and a conversion decodes no other frame.
-    frames_per_episode: int = 8
+    # Frames sampled per episode and camera for the image rules, evenly spaced from the first
+    # to the last (from a video, each is the nearest keyframe at or before its place, which
+    # decodes alone): a blank stretch longer than a third of the episode always contains one.
+    # Each costs a decode (4.6 ms for a 256x256 AV1 keyframe of textured content here), and
+    # a conversion decodes no other frame: 8 took 1.8x as long on 2-camera video.
+    frames_per_episode: int = 4
     # Robust z-score |0.6745 (L - median) / MAD| above which an episode length is abnormal
     # (Iglewicz & Hoaglin's outlier rule), among the episodes of its task; applied with at
     # least `min_episodes_for_length` episodes, since a median of fewer says little.
@@ -225,8 +227,9 @@ def grey(image: np.ndarray) -> np.ndarray:
 
 
 def sharpness(image: np.ndarray) -> float:
-    """Variance of the 4-neighbour Laplacian of the grey image (interior pixels)."""
-    g = grey(image)
+    """Variance of the 4-neighbour Laplacian of the grey image (interior pixels); a 2-D array
+    is taken as the grey image itself."""
+    g = grey(image) if np.ndim(image) == 3 else np.asarray(image, dtype=np.float64)
     if min(g.shape) < 3:
         return 0.0
     lap = g[:-2, 1:-1] + g[2:, 1:-1] + g[1:-1, :-2] + g[1:-1, 2:] - 4 * g[1:-1, 1:-1]
@@ -237,14 +240,15 @@ def check_frames(frames: list[np.ndarray], cfg: CleaningConfig) -> tuple[str, st
     """(reason, detail) when sampled frames of one camera are too often blank or blurred."""
     if not frames:
         return None
-    stds = np.array([grey(f).std() for f in frames])
+    greys = [grey(f) for f in frames]
+    stds = np.array([g.std() for g in greys])
     blank = stds < cfg.blank_std
     if blank.mean() > cfg.max_blank_fraction:
         return (
             BLANK_FRAMES,
             f"{blank.sum()} of {len(frames)} sampled frames blank (grey std < {cfg.blank_std})",
         )
-    sharp = np.array([sharpness(f) for f, b in zip(frames, blank, strict=True) if not b])
+    sharp = np.array([sharpness(g) for g, b in zip(greys, blank, strict=True) if not b])
     blurred = sharp < cfg.min_sharpness
     if len(sharp) and blurred.mean() > cfg.max_blur_fraction:
         return MOTION_BLUR, (
