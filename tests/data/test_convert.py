@@ -67,9 +67,10 @@ def test_lerobot_loads_every_member_back(mix):
     out, report = mix
     counts = report.to_dict()["datasets"]
     lib = LeRobotDataset(
-        "abot/libero", root=out / "datasets" / "libero",
+        "abot/libero",
+        root=out / "datasets" / "libero",
         delta_timestamps={"action": [i / 20 for i in range(4)]},
-    )  # fmt: skip
+    )
     alo = LeRobotDataset("abot/aloha", root=out / "datasets" / "aloha")
     assert lib.num_episodes == counts["libero"]["kept"] == 6
     assert alo.num_episodes == counts["aloha"]["kept"] == 3
@@ -172,8 +173,10 @@ def test_statistics_equal_numpy_on_the_pooled_frames(mix):
     # The datasets' sketches (kept apart from what the loader reads) merge to the overall ones.
     from abot_core.codec import NormStats
 
-    sk = {n: NormStats.load(out / "meta" / "abot_sketches" / f"{n}.action.json")
-          for n in ("libero", "aloha")}  # fmt: skip
+    sk = {
+        n: NormStats.load(out / "meta" / "abot_sketches" / f"{n}.action.json")
+        for n in ("libero", "aloha")
+    }
     assert sk["libero"].to_dict() == groups["libero"].to_dict()
     assert sk["libero"].merge(sk["aloha"]).to_dict() == groups["overall"].to_dict()
 
@@ -253,9 +256,12 @@ def test_a_killed_conversion_resumes_without_losing_or_duplicating(tmp_path, lib
     if phase == "finish":
         assert (partial / "out" / "datasets").is_dir()  # killed half-written
     convert(
-        [Source.from_preset("libero", libero_root)], out, workers=1, episodes_per_task=2,
+        [Source.from_preset("libero", libero_root)],
+        out,
+        workers=1,
+        episodes_per_task=2,
         progress=False,
-    )  # fmt: skip
+    )
     assert not partial.exists()
     ref = tmp_path / "ref"  # one task, in another process
     convert([Source.from_preset("libero", libero_root)], ref, workers=2, progress=False)
@@ -272,8 +278,13 @@ def test_two_local_tasks_equal_one_task(tmp_path, mix, libero_root, aloha_root):
     libero = Source.from_preset("libero", libero_root)
     libero = Source(**{**libero.__dict__, "subtasks": "meta/subtasks.jsonl"})
     split = tmp_path / "split"  # LIBERO in two tasks, run by two processes at once
-    convert([libero, Source.from_preset("aloha", aloha_root)], split, workers=2,
-            episodes_per_task=3, progress=False)  # fmt: skip
+    convert(
+        [libero, Source.from_preset("aloha", aloha_root)],
+        split,
+        workers=2,
+        episodes_per_task=3,
+        progress=False,
+    )
     same_output(split, out)
 
 
@@ -311,10 +322,13 @@ def test_ambiguous_missing_or_mismatched_sources_are_refused_before_writing(
     (tmp_path / "empty").mkdir()
     with pytest.raises(SourceError) as e:
         convert(
-            [Source.from_preset("libero", tmp_path / "nowhere"),
-             Source.from_preset("libero", tmp_path / "empty")],
-            tmp_path / "o", progress=False,
-        )  # fmt: skip
+            [
+                Source.from_preset("libero", tmp_path / "nowhere"),
+                Source.from_preset("libero", tmp_path / "empty"),
+            ],
+            tmp_path / "o",
+            progress=False,
+        )
     assert "nowhere: missing_source: " in str(e.value) and "no such folder" in str(e.value)
     assert "empty: missing_source: " in str(e.value) and "no meta/info.json" in str(e.value)
     broken = tmp_path / "broken"
@@ -398,8 +412,16 @@ def fixture_with_drops(root, videos):
             frame["observation.images.image"] = np.zeros_like(frame["observation.images.image"])
         return frame
 
-    return write_libero(root, episodes=6, length=lambda e: 60 if e == 2 else 12, size=32,
-                        videos=videos, edit=black, file_mb=0.004, video_mb=0.01)  # fmt: skip
+    return write_libero(
+        root,
+        episodes=6,
+        length=lambda e: 60 if e == 2 else 12,
+        size=32,
+        videos=videos,
+        edit=black,
+        file_mb=0.004,
+        video_mb=0.01,
+    )
 
 
 # lerobot's pyav backend goes through torchvision's deprecated video reader.
@@ -418,8 +440,9 @@ def test_frames_are_the_sources_bit_for_bit(tmp_path, videos):
         assert len(list((root / "videos" / "observation.images.image").rglob("*.mp4"))) >= 2
     assert len(list((root / "data").rglob("*.parquet"))) >= 2
     out = tmp_path / "out"
-    rep = convert([Source.from_preset("libero", root)], out, workers=2, episodes_per_task=2,
-                  progress=False)  # fmt: skip
+    rep = convert(
+        [Source.from_preset("libero", root)], out, workers=2, episodes_per_task=2, progress=False
+    )
     by = {e["episode_index"]: e for e in rep.episodes}
     assert [e for e in by if not by[e]["kept"]] == [2, 4]
     assert by[2]["dropped"] == ["abnormal_length"] and by[4]["dropped"] == ["blank_frames"]
@@ -476,8 +499,13 @@ def test_reencoding_is_an_option(tmp_path, codec):
 
     root = write_libero(tmp_path / "src", episodes=3, length=10, size=48)  # PNG images
     out = tmp_path / "out"
-    convert([Source.from_preset("libero", root)], out, reencode=Reencode(32, codec),
-            episodes_per_task=2, progress=False)  # fmt: skip
+    convert(
+        [Source.from_preset("libero", root)],
+        out,
+        reencode=Reencode(32, codec),
+        episodes_per_task=2,
+        progress=False,
+    )
     member = out / "datasets" / "src"
     info = read_info(member)
     feat = info["features"]["observation.images.main"]
@@ -496,8 +524,11 @@ def test_reencoding_is_an_option(tmp_path, codec):
     # closer to it than to the neighbours it is one pixel shifted from.
     for i in (0, 9, 10, 29):
         got = grey_at(b, "observation.images.main", i, False)
-        err = {j: np.abs(got - grey_at(a, "observation.images.image", j, True)).mean()
-               for j in (i - 1, i, i + 1) if 0 <= j < 30}  # fmt: skip
+        err = {
+            j: np.abs(got - grey_at(a, "observation.images.image", j, True)).mean()
+            for j in (i - 1, i, i + 1)
+            if 0 <= j < 30
+        }
         assert err[i] < 10 and all(err[i] < 0.6 * e for j, e in err.items() if j != i), err
 
 

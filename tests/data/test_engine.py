@@ -81,16 +81,8 @@ def test_a_slurm_conversion_equals_a_local_one(tmp_path, fake_slurm, libero_root
     convert([src], local, workers=1, progress=False)
     same_output(out, local)
     # The command line: submitted, then done (the stand-in runs the jobs at once).
-    args = [
-        "convert",
-        f"libero:{libero_root}",
-        "--out",
-        str(tmp_path / "cli"),
-        "--slurm-partition",
-        "cpu",
-        "--slurm-time",
-        "0:30:00",
-    ]
-    assert main(args) == 0
+    cli = tmp_path / "cli"
+    args = f"convert libero:{libero_root} --out {cli} --slurm-partition cpu --slurm-time 0:30:00"
+    assert main(args.split()) == 0
     assert "submitted 1 tasks" in capsys.readouterr().err
-    same_output(tmp_path / "cli", local)
+    same_output(cli, local)

@@ -108,29 +108,18 @@ def test_a_policy_trains_on_the_mix(three, tmp_path, capsys):
     from abot.cli import main
 
     out, _ = three
-    args = [
-        "train",
-        "--data",
-        str(out),
-        "--out",
-        str(tmp_path / "run"),
-        "--set",
+    sets = [
         "size=tiny",
-        "--set",
         "batch_size=8",
-        "--set",
         "k_draws=1",
-        "--set",
         "val_frames=16",
-        "--set",
         "progress=false",
-        "--set",
         "max_steps=3",
-        "--set",
         "image_size=32",
-        "--set",
         "workers=2",
     ]
+    args = ["train", "--data", str(out), "--out", str(tmp_path / "run")]
+    args += [x for kv in sets for x in ("--set", kv)]
     assert main(args) == 0
     assert "step_0000003" in capsys.readouterr().out
     rows = [json.loads(r) for r in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

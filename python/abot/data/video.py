@@ -85,8 +85,9 @@ class VideoFrames:
         out = []
         for t in np.asarray(timestamps, dtype=np.float64):
             try:
-                entry.container.seek(max(int(t / entry.stream.time_base), 0),
-                                     stream=entry.stream, backward=True)  # fmt: skip
+                entry.container.seek(
+                    max(int(t / entry.stream.time_base), 0), stream=entry.stream, backward=True
+                )
                 frame = next(entry.container.decode(entry.stream), None)
             except Exception as e:  # av raises its own errors from FFmpeg
                 raise VideoError(f"{path}: cannot seek to {t:.4f} s ({e})") from e
