@@ -86,7 +86,7 @@ class VideoFrames:
         for t in np.asarray(timestamps, dtype=np.float64):
             try:
                 entry.container.seek(
-                    max(int(t / entry.stream.time_base), 0), stream=entry.stream, backward=True
+                    max(round(t / entry.stream.time_base), 0), stream=entry.stream, backward=True
                 )
                 frame = next(entry.container.decode(entry.stream), None)
             except Exception as e:  # av raises its own errors from FFmpeg
@@ -116,7 +116,7 @@ class VideoFrames:
             if decoder is None or t < pos - TOLERANCE_S or (t - pos) * fps > entry.keyframe_gap:
                 try:
                     entry.container.seek(
-                        max(int(t / stream.time_base), 0), stream=stream, backward=True
+                        max(round(t / stream.time_base), 0), stream=stream, backward=True
                     )
                 except Exception as e:  # av raises its own errors from FFmpeg
                     raise VideoError(f"{path}: cannot seek to {t:.4f} s ({e})") from e
