@@ -26,7 +26,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -57,18 +56,10 @@ def _tree_rss(pid: int) -> int:
 
 
 def measure(kind: str, root: str, workers: int, batches: int, extra: dict) -> dict:
-    """Runs in a child process: items/s and peak memory of one loader."""
+    """Runs in a child process: items/s of one loader (its parent samples the memory)."""
     import torch
     from torch.utils.data import DataLoader, RandomSampler
 
-    peak = [0]
-    stop = threading.Event()
-
-    def sample() -> None:
-        while not stop.wait(0.05):
-            peak[0] = max(peak[0], _tree_rss(os.getpid()))
-
-    threading.Thread(target=sample, daemon=True).start()
     g = torch.Generator().manual_seed(0)
     if kind == "lerobot":
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -111,9 +102,7 @@ def measure(kind: str, root: str, workers: int, batches: int, extra: dict) -> di
             it = iter(loader)
             b = next(it)
         n += len(b["action"])
-    rate = n / (time.perf_counter() - t0)
-    stop.set()
-    return {"items_s": rate, "peak_mb": peak[0] / 2**20}
+    return {"items_s": n / (time.perf_counter() - t0)}
 
 
 def child(kind: str, root: Path, workers: int, batches: int, **extra: object) -> dict:
@@ -122,10 +111,18 @@ def child(kind: str, root: Path, workers: int, batches: int, **extra: object) ->
         "import bench_loader as b; "
         f"print(json.dumps(b.measure({kind!r}, {str(root)!r}, {workers}, {batches}, {extra!r})))"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], check=True, capture_output=True, text=True
-    ).stdout
-    return json.loads(out.strip().splitlines()[-1])
+    # Memory is sampled from here: a sampling thread inside would take the GIL from the loader.
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+    )
+    peak = 0
+    while proc.poll() is None:
+        peak = max(peak, _tree_rss(proc.pid))
+        time.sleep(0.05)
+    out = proc.stdout.read() if proc.stdout else ""
+    if proc.returncode:
+        raise RuntimeError(f"{kind} loader on {root} failed ({proc.returncode})")
+    return {**json.loads(out.strip().splitlines()[-1]), "peak_mb": peak / 2**20}
 
 
 def png_rows(tmp: Path) -> list[tuple]:
