@@ -88,10 +88,6 @@ class Plan:
     tasks: tuple[tuple[int, int, int], ...]
     translate: str  # the translate hook's name ("" for none)
 
-    @property
-    def embodiments(self) -> list[str]:
-        return sorted({p.source.embodiment for p in self.sources})
-
 
 def make_plan(
     sources: Sequence[Source],
