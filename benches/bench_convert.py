@@ -1,7 +1,7 @@
 """Conversion: the whole ``abot convert`` command, against the converter it replaced (frames
 through lerobot's ``add_frame`` / ``save_episode``, videos decoded into PNGs), in one run.
 
-    .venv/bin/python benches/bench_convert.py [--fixtures DIR] [--baseline REV]
+    .venv/bin/python benches/bench_convert.py [--fixtures DIR] [--baseline REV] [--only NAME ...]
 
 Fixtures, written by lerobot's own writer (kept in ``--fixtures`` for the next run; writing
 them takes most of an hour on 2 cores):
@@ -95,6 +95,8 @@ def main() -> None:
     parser.add_argument("--fixtures", type=Path, default=Path(tempfile.gettempdir()) / "abot-bench")
     parser.add_argument("--baseline", default=BASELINE, help="git revision of the old converter")
     parser.add_argument("--repeat", type=int, default=3, help="runs of the new converter")
+    parser.add_argument("--only", choices=sorted(FIXTURES), nargs="*", default=sorted(FIXTURES),
+                        help="fixtures to run (default: all)")  # fmt: skip
     args = parser.parse_args()
     args.fixtures.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="abot-bench-convert-"))
@@ -103,6 +105,8 @@ def main() -> None:
     rows = []
     try:
         for name, (episodes, length, cam, old_episodes) in FIXTURES.items():
+            if name not in args.only:
+                continue
             for who, n, e, repeat in (
                 ("abot convert", episodes, env, args.repeat),
                 ("previous converter", old_episodes, old_env, 1),

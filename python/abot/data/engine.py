@@ -29,6 +29,7 @@ def save_plan(work: Path, plan: Plan) -> None:
     tmp = work / f"{PLAN}.{os.getpid()}.tmp"
     tmp.write_bytes(pickle.dumps(plan))
     os.replace(tmp, work / PLAN)
+    _plans[str(work)] = plan  # forked workers inherit it
 
 
 def load_plan(work: Path) -> Plan:
@@ -108,6 +109,10 @@ def run_local(work: Path, tasks: int, workers: int) -> None:
     """Runs every unfinished task on this machine, ``workers`` at a time (1: in this
     process). Tasks log to ``work/engine/logs/``; errors reach the console."""
     import multiprocess.util
+
+    # pyarrow imports pandas at its first table (0.7 s here): imported once before the fork,
+    # it costs the workers nothing.
+    import pandas  # noqa: F401
 
     multiprocess.util.register_after_fork(_die_with_parent, _die_with_parent)
     logger.disable("datatrove")  # its console summary; our own progress bar says more

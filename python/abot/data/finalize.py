@@ -187,7 +187,7 @@ def _parts(
         table = pa.concat_tables(
             table.slice(starts[i], e["frames"]) for i, e in enumerate(staged) if e["kept"]
         )
-        task = member_task[table["task_index"].to_numpy()]
+        task = member_task[fixed_list(table, "task_index", np.int64)[:, 0]]
         sub = np.concatenate([e["subtask_index"] for e in kept])
         table = table.set_column(
             table.schema.get_field_index("task_index"), "task_index", pa.array(task)

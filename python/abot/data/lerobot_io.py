@@ -221,17 +221,31 @@ class EpisodeReader:
         self.first, self.stop = first, len(episodes.index) if stop is None else stop
         self.videos = VideoFrames()
         self._path: Path | None = None
+        self._file: pq.ParquetFile | None = None  # opened once: its footer lists every episode
         self._groups: list[int] | None = None
         self._columns: dict[str, pa.Array] = {}
         self._rows: dict[int, np.ndarray] = {}  # episode index -> row positions in frame order
 
+    def close(self) -> None:
+        """Closes the open data file and video decoders."""
+        if self._file is not None:
+            self._file.close()
+        self._path = self._file = None
+        self.videos.close()
+
     def _load(self, path: Path, columns: list[str]) -> None:
         if path != self._path:
+            if self._file is not None:
+                self._file.close()
+            try:
+                self._file = pq.ParquetFile(path)
+            except (OSError, pa.ArrowInvalid) as err:
+                raise DatasetFormatError(f"{path}: unreadable parquet file ({err})") from err
             self._path, self._columns = path, {}
             self._groups = self._row_groups(path)
             ids = self._read(path, ["episode_index", "frame_index"])
-            ep = ids["episode_index"].to_numpy()
-            order = np.lexsort((ids["frame_index"].to_numpy(), ep))
+            ep = fixed_list(ids, "episode_index", np.int64)[:, 0]
+            order = np.lexsort((fixed_list(ids, "frame_index", np.int64)[:, 0], ep))
             bounds = np.flatnonzero(np.diff(ep[order])) + 1
             self._rows = {int(ep[g[0]]): g for g in np.split(order, bounds) if len(g)}
         missing = [c for c in columns if c not in self._columns]
@@ -246,11 +260,11 @@ class EpisodeReader:
         mine = [p for p in range(self.first, self.stop) if e.data_file[p] == path]
         lo = min(int(e.start[p]) for p in mine)
         hi = max(int(e.start[p] + e.length[p]) for p in mine)
-        try:
-            meta = pq.ParquetFile(path).metadata
-            col = meta.schema.names.index("index")
-        except (OSError, pa.ArrowInvalid, ValueError) as err:
-            raise DatasetFormatError(f"{path}: unreadable parquet file ({err})") from err
+        assert self._file is not None
+        meta = self._file.metadata
+        if "index" not in meta.schema.names:
+            raise DatasetFormatError(f"{path}: no 'index' column")
+        col = meta.schema.names.index("index")
         groups = []
         for g in range(meta.num_row_groups):
             st = meta.row_group(g).column(col).statistics
@@ -262,9 +276,10 @@ class EpisodeReader:
 
     def _read(self, path: Path, columns: list[str]) -> pa.Table:
         try:
+            assert self._file is not None
             if self._groups is None:
-                return _read(path, columns)
-            return pq.ParquetFile(path).read_row_groups(self._groups, columns=columns)
+                return self._file.read(columns=columns)
+            return self._file.read_row_groups(self._groups, columns=columns)
         except (OSError, pa.ArrowInvalid, KeyError) as e:
             raise DatasetFormatError(f"{path}: cannot read columns {columns}: {e}") from e
 

@@ -73,7 +73,7 @@ def run_task(plan: Plan, rank: int, work: Path) -> None:
     for cam, w in writers.items():
         w.close()
         os.replace(w.path, video_part(work, rank, cam))
-    reader.videos.close()
+    reader.close()
     if tables:
         table = pa.concat_tables(tables)
 
