@@ -52,7 +52,7 @@ def plot_losses(metrics: Path, out: Path) -> Path:
     train = [r for r in rows if "loss" in r]
     val = [r for r in rows if "validation" in r and r["validation"]]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for key in ("flow", "fast"):
+    for key in ("flow", "fast", "mlp"):
         pts = [(r["step"], r[key]) for r in train if key in r]
         if pts:
             axes[0].plot(*zip(*pts, strict=True), label=key)

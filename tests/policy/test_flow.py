@@ -45,7 +45,7 @@ def test_losses_follow_their_formulas_and_respect_the_mask():
         tau = head.sample_tau(len(aa), gen)
         eps = torch.randn(aa.shape, generator=gen)
         t = tau[:, None, None]
-        noisy = t * aa + (1 - t) * eps
+        noisy = (t * aa + (1 - t) * eps) * m.amax(1, keepdim=True)  # padded arm held at 0
         out = 0.5 * noisy
         if kind == "aml":
             d = (1 - t).clamp_min(0.05)
@@ -59,6 +59,36 @@ def test_losses_follow_their_formulas_and_respect_the_mask():
         b = a.clone()
         b[~mask] = 1e6
         assert torch.allclose(head.loss(b, mask, generator=torch.Generator().manual_seed(5)), loss)
+
+
+@pytest.mark.parametrize("kind", ["aml", "v_pred", "a_pred"])
+def test_padded_dims_see_at_every_euler_step_what_training_showed_them(kind):
+    """A fresh expert outputs 0 everywhere, and the padded arm's outputs never get a gradient,
+    so they stay 0. Whatever the sampler then feeds the padded dims must match training's
+    noisy input there at the same time (under v_pred a zero velocity used to leave them at ε,
+    std 1 where training had 1 − τ)."""
+    n, steps = 2000, 4
+    mask = torch.zeros(n, H, A, dtype=torch.bool)
+    mask[:, :, 7:] = True  # single-arm data: the right arm's dims
+    mask[: n // 2, 12:] = False  # some chunks end early
+    seen: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def fresh(noisy, tau):
+        seen.append((noisy.clone(), tau.clone()))
+        return torch.zeros_like(noisy)
+
+    head = FlowHead(fresh, prediction=kind, k_draws=1)
+    head.sample((n, H, A), steps=steps, generator=torch.Generator().manual_seed(3), mask=mask)
+    sampled = [x[:, :, :7].std().item() for x, _ in seen]
+    for i in range(steps):
+        seen.clear()
+        head.sample_tau = lambda m, *_, i=i: torch.full((m,), i / steps)  # type: ignore[method-assign]
+        actions = torch.randn(n, H, A) * mask[:, :1]  # padded dims normalise to 0
+        head.loss(actions, mask, generator=torch.Generator().manual_seed(i))
+        (noisy, tau), = seen
+        assert torch.all(tau == i / steps)
+        trained = noisy[:, :, :7].std().item()
+        assert abs(sampled[i] - trained) <= 0.02, (kind, i, sampled[i], trained)
 
 
 def test_time_schedules():
@@ -112,6 +142,30 @@ def test_the_expert_trains_and_samples_with_masks():
         model(x, tau, state, cond2, cond_mask)[0],
         atol=1e-5,
     )
+
+
+def test_the_expert_normalises_its_condition_and_is_modulated_by_the_state():
+    torch.manual_seed(1)
+    cfg = CONFIGS["tiny"]
+    model = ActionExpert(cfg)
+    for p in model.parameters():  # past the zero initialisation of the gates and the output
+        torch.nn.init.normal_(p, std=0.1)
+    _, _, state, cond, cond_mask = _expert_batch(cfg)
+    tau = torch.full((B,), 0.3)
+    x = torch.randn(B, cfg.horizon, cfg.action_dim)
+    out = model(x, tau, state, cond, cond_mask)
+    # Condition tokens of any scale reach the attention at one scale.
+    assert torch.allclose(model(x, tau, state, 30.0 * cond, cond_mask), out, atol=1e-4)
+    # Each block's AdaLN depends on the state: with no self-attention block (depth 1) the
+    # state token cannot reach the action tokens through the sequence, yet the state counts.
+    one = ActionExpert(DiTConfig(width=64, depth=1, heads=4, cond_dim=64, future_tokens=2))
+    for p in one.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    with torch.no_grad():
+        one.state_in.weight.zero_()
+        one.state_in.bias.zero_()
+    moved = one(x, tau, state + 1.0, cond, cond_mask)
+    assert not torch.allclose(one(x, tau, state, cond, cond_mask), moved)
 
 
 def test_named_sizes():

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from abot.data.loader import RawDataset, UniActDataset
+from abot.policy.features import NATIVE_STD_FLOOR
 from abot.policy.model import AMLPolicy, PolicyConfig
 
 
@@ -62,14 +63,17 @@ def test_policy_has_a_native_state_token():
 
 
 def test_native_state_is_standardised_with_training_statistics():
-    cfg = PolicyConfig(size="tiny", horizon=4, native_state=3, vocabulary=("reach",))
+    cfg = PolicyConfig(size="tiny", horizon=4, native_state=4, vocabulary=("reach",))
+    # A dim that barely moved in training (std 8e-5) is scaled by 1 / NATIVE_STD_FLOOR, not
+    # 1 / 8e-5: a 1 cm change at inference stays a standardised 1, not 120.
+    x = np.array([[0.10, 5.0, 0.0, 0.3], [0.12, 7.0, 0.0, 0.3001], [0.14, 9.0, 0.0, 0.3002]])
     features = AMLPolicy(cfg).features
-    x = np.array([[0.10, 5.0, 0.0], [0.12, 7.0, 0.0], [0.14, 9.0, 0.0]])
     features.set_native_stats(x)
-    np.testing.assert_allclose(features.native_mean.numpy(), [0.12, 7.0, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(features.native_mean.numpy(), [0.12, 7.0, 0.0, 0.3001], rtol=1e-6)
     std = x.std(axis=0)
-    np.testing.assert_allclose(features.native_scale.numpy(), [1 / std[0], 1 / std[1], 0.0],
-                               rtol=1e-5)  # fmt: skip
+    assert 1e-5 < std[3] < NATIVE_STD_FLOOR
+    want = [1 / std[0], 1 / std[1], 0.0, 1 / NATIVE_STD_FLOOR]
+    np.testing.assert_allclose(features.native_scale.numpy(), want, rtol=1e-5)
     # They are part of the weights, so a checkpoint carries them.
     assert {"native_mean", "native_scale"} <= {k.split(".")[-1] for k in features.state_dict()}
 

@@ -107,6 +107,7 @@ def test_a_pluggable_3d_encoder_trains_with_the_policy(fusion):
     for _ in range(5):
         opt.zero_grad()
         policy(batch)["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)  # as the trainer does
         opt.step()
     assert policy.features.encoder.proj.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="cannot import"):
@@ -336,6 +337,29 @@ def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, 
     r = json.loads((tmp_path / "eval" / "results.jsonl").read_text().splitlines()[0])
     assert summary["overall"]["episodes"] == 1 and r["steps"] > 0
     assert r["success"] or r["reason"].startswith("not solved")  # ran to the end, no fault
+
+
+def test_the_mlp_floor_trains_validates_and_serves_like_the_flow_policy(mw_uniact, tmp_path):
+    from abot.policy.inference import TrainedPolicy
+
+    cfg = override(_cfg(mw_uniact, tmp_path / "mlp", max_steps=3), ["head=mlp", "t_eps=0.1"])
+    ckpt = train(cfg)
+    rows = [json.loads(x) for x in (tmp_path / "mlp" / "metrics.jsonl").read_text().splitlines()]
+    losses = [r for r in rows if "loss" in r]
+    assert losses and all(r["mlp"] == r["loss"] and "flow" not in r for r in losses)
+    assert all(0.0 <= r["clipped_share"] <= 1.0 for r in losses)
+    val = [r["validation"] for r in rows if "validation" in r][-1]
+    assert 0 < val["overall"]["mae_pos"] < 0.05
+    state = json.loads((ckpt / "state.json").read_text())
+    assert state["policy"]["head"] == "mlp" and state["policy"]["t_eps"] == 0.1  # recorded
+    policy = TrainedPolicy(ckpt)
+    obs = {
+        "state": np.r_[0.0, 0.6, 0.2, 1.0, np.zeros(35)],
+        "instruction": "reach the goal",
+        "images": {"corner": np.zeros((32, 32, 3), np.uint8)},
+    }
+    u = policy.predict_unified(obs)
+    assert u.shape == (16, 14) and np.all(u[:, :7] == 0) and np.isfinite(u).all()
 
 
 def test_state_dropout_hides_proprioception_from_the_action_expert():

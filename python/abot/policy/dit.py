@@ -2,9 +2,15 @@
 
 Tokens are ``[state token, n learned future tokens, H action tokens]``; the action tokens get a
 learned position embedding. Each block modulates its inputs with AdaLN from the denoising time
-(zero-initialised gates, so a fresh block is the identity), then attends — cross-attention to the
-condition tokens in even blocks, self-attention over the sequence in odd ones — and applies a
-GELU-tanh MLP. The action tokens are projected back to the 14 unified dims.
+and the state (zero-initialised gates, so a fresh block is the identity), then attends —
+cross-attention to the condition tokens in even blocks, self-attention over the sequence in odd
+ones — and applies a GELU-tanh MLP. The action tokens are projected back to the 14 unified dims.
+
+The condition tokens are layer-normalised once before the blocks read them: providers differ
+in scale by an order of magnitude (learned word embeddings ≈ 11 at initialisation, a state MLP
+≈ 2, a VLM's hidden states far more), and unnormalised the largest dominates every attention
+logit. The state enters the AdaLN conditioning as well as the sequence, so that every block,
+not only the self-attention ones, is modulated by it.
 """
 
 from __future__ import annotations
@@ -120,6 +126,8 @@ class ActionExpert(nn.Module):
         self.future = nn.Parameter(torch.randn(cfg.future_tokens, w) * 0.02)
         self.pos = nn.Parameter(torch.randn(cfg.horizon, w) * 0.02)
         self.time = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, w))
+        self.state_ada = nn.Linear(cfg.state_dim, w)
+        self.cond_norm = nn.LayerNorm(cfg.cond_dim, eps=1e-6)
         self.blocks = nn.ModuleList(Block(cfg, cross=i % 2 == 0) for i in range(cfg.depth))
         self.norm = nn.LayerNorm(w, elementwise_affine=False, eps=1e-6)
         self.ada_out = nn.Sequential(nn.SiLU(), nn.Linear(w, 2 * w))
@@ -144,7 +152,8 @@ class ActionExpert(nn.Module):
             raise ValueError(f"noisy: horizon {h}, the expert was built for {self.cfg.horizon}")
         if len(cond) == 0 or b % len(cond):
             raise ValueError(f"cond: {len(cond)} rows, expected a divisor of noisy's {b}")
-        t = self.time(timestep_embedding(tau, self.cfg.width))
+        t = self.time(timestep_embedding(tau, self.cfg.width)) + self.state_ada(state)
+        cond = self.cond_norm(cond)
         tokens = torch.cat(
             [
                 self.state_in(state)[:, None],

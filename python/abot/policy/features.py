@@ -28,6 +28,9 @@ STATE = "observation.state"
 NATIVE_STATE = "observation.native_state"
 
 _WORD = re.compile(r"[a-z0-9]+")
+# Native states mix metres, radians, quaternion parts and 0-1 grippers; 1 cm (or 0.01 of a
+# unit) is well below what any of them needs resolved and bounds the standardised input.
+NATIVE_STD_FLOOR = 0.01
 
 
 def words(text: str) -> list[str]:
@@ -131,10 +134,12 @@ class EmbeddedFeatures(FeatureProvider):
 
     def set_native_stats(self, x: np.ndarray) -> None:
         """Standardise the native state with the mean and std of the training frames ``x``
-        (N, width); constant dims (padding among them) map to 0."""
+        (N, width); constant dims (padding among them) map to 0, and no dim is scaled by more
+        than 1 / ``NATIVE_STD_FLOOR``: a dim nearly constant in training (an object that
+        never moved) would otherwise turn a small change at inference into a huge input."""
         x = np.asarray(x, dtype=np.float64)
         mean, std = x.mean(axis=0), x.std(axis=0)
-        scale = np.where(std > 1e-8, 1.0 / np.maximum(std, 1e-8), 0.0)
+        scale = np.where(std > 1e-8, 1.0 / np.maximum(std, NATIVE_STD_FLOOR), 0.0)
         self.native_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
         self.native_scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
 

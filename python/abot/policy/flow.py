@@ -9,6 +9,11 @@
 The noisy chunk is A_τ = τ A + (1 − τ) ε, τ = 0 pure noise. Times come from the released
 Beta(1.5, 1) schedule τ = (s − u)/s, s = 0.999, or logit-normal (−0.8, 0.8); each sample gets
 ``k_draws`` noise/time draws. Losses are averaged over the dims the action mask marks.
+
+Dims the mask never marks in a chunk (the padded arm of single-arm data) are held at 0 in the
+noisy chunk, in training and at every Euler step alike: their outputs get no gradient, so
+what a sampler would otherwise feed back there (ε for ever under ``v_pred``, whose velocity
+stays 0) is an input the expert never saw in training.
 """
 
 from __future__ import annotations
@@ -82,7 +87,7 @@ class FlowHead(nn.Module):
         tau = self.sample_tau(len(a), generator, a.device).to(a.dtype)
         eps = torch.randn(a.shape, generator=generator, device=a.device, dtype=a.dtype)
         t = tau[:, None, None]
-        noisy = t * a + (1 - t) * eps
+        noisy = (t * a + (1 - t) * eps) * active_dims(m)
         out = self.model(noisy, tau, *ctx)
         if self.prediction == "aml":
             denom = (1 - t).clamp_min(self.t_eps)
@@ -101,17 +106,31 @@ class FlowHead(nn.Module):
         steps: int = 4,
         generator: torch.Generator | None = None,
         noise: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """A clean chunk of ``shape`` (B, H, A) from ``steps`` Euler steps of the flow, starting
-        at ``noise`` (default: standard normal)."""
+        at ``noise`` (default: standard normal). ``mask`` (B, H, A) or (B, 1, A), the action
+        mask as in training: dims it never marks stay 0 (default: every dim is real)."""
         if steps < 1:
             raise ValueError(f"steps must be >= 1, got {steps}")
         x = noise if noise is not None else torch.randn(shape, generator=generator)
+        if mask is not None and (mask.ndim != 3 or mask.shape[::2] != x.shape[::2]):
+            raise ValueError(
+                f"mask: shape {tuple(mask.shape)}, expected (B, H or 1, A) for chunks "
+                f"{tuple(x.shape)}"
+            )
+        keep = active_dims(mask.to(x.device, x.dtype)) if mask is not None else 1.0
+        x = x * keep
         for i in range(steps):
             tau = torch.full((x.shape[0],), i / steps, dtype=x.dtype, device=x.device)
             out = self.model(x, tau, *context)
             # At inference 1 − τ ≥ 1/steps; the training clamp would stop the flow short of
             # τ = 1 for steps > 1/t_eps, so the exact denominator is used.
             v = out if self.prediction == "v_pred" else (out - x) / (1 - i / steps)
-            x = x + v / steps
+            x = (x + v / steps) * keep
         return x
+
+
+def active_dims(mask: torch.Tensor) -> torch.Tensor:
+    """(B, 1, A): 1 where the action mask (B, H, A) marks a dim at any step of the chunk."""
+    return mask.amax(dim=1, keepdim=True).to(mask.dtype)

@@ -124,6 +124,7 @@ class TrainedPolicy:
             "observation.state": torch.from_numpy(np.asarray(s, dtype=np.float32)),
             "instruction": [str(observation.get("instruction", ""))],
             "camera_mask": torch.ones(1, len(self.cfg.cameras), dtype=torch.bool),
+            "action_mask": torch.from_numpy(self.mask)[None, None],  # the robot's real dims
         }
         if self.cfg.native_state:
             if len(state) > self.cfg.native_state:

@@ -1,5 +1,6 @@
 """The AML policy: condition tokens → DiT action expert inside a flow head, and optionally the
-FAST token head on the same tokens (stage-1 pre-training)."""
+FAST token head on the same tokens (stage-1 pre-training); or, as the floor every AML result is
+measured against, a plain MLP head on the same tokens (``head="mlp"``)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from abot.policy.dit import CONFIGS, ActionExpert
 from abot.policy.features import EmbeddedFeatures, FeatureProvider
 from abot.policy.flow import PREDICTIONS, SCHEDULES, FlowHead
 
-HEADS = ("flow", "fast", "both")
+HEADS = ("flow", "fast", "both", "mlp")
 ACTION, MASK, STATE = "action", "action_mask", "observation.state"
 
 
@@ -28,7 +29,7 @@ class PolicyConfig:
     k_draws: int = 4
     t_eps: float = 0.05
     steps: int = 4  # Euler steps at inference
-    head: str = "flow"  # "flow", "fast" or "both"
+    head: str = "flow"  # "flow", "fast", "both" or "mlp"
     features: str = "embedded"  # or "vlm:<local folder>"
     vlm_layer: str = "last"  # VLM features: "last", "intermediate" or "all"
     action_queries: int = 0  # VLM features: learned queries appended to the prompt
@@ -139,6 +140,11 @@ class AMLPolicy(nn.Module):
             if cfg.fast_vocab < 1 or cfg.fast_len < 1:
                 raise ValueError("head 'fast' needs fast_vocab and fast_len (set by the trainer)")
             self.fast = FastHead(self.features.dim, cfg.fast_vocab, cfg.fast_len, base.width // 2)
+        self.mlp = None
+        if cfg.head == "mlp":
+            from abot.policy.mlp_head import MLPHead
+
+            self.mlp = MLPHead(self.features.dim, cfg.horizon, state_dim=dit.state_dim)
         self.null_state = nn.Parameter(torch.zeros(dit.state_dim)) if cfg.state_dropout else None
 
     def expert_state(
@@ -173,6 +179,11 @@ class AMLPolicy(nn.Module):
             if fast_tokens is None:
                 raise ValueError("head 'fast' needs the batch's FAST tokens")
             out["fast"] = self.fast.loss(fast_tokens.to(cond.device), cond, cond_mask)
+        if self.mlp is not None:
+            state = self.expert_state(batch, cond.device, generator)
+            actions = batch[ACTION].to(cond.device).float()
+            mask = batch[MASK].to(cond.device)
+            out["mlp"] = self.mlp.loss(actions, mask, state, cond, cond_mask)
         out["loss"] = sum(out.values())  # type: ignore[assignment]
         return out
 
@@ -183,15 +194,27 @@ class AMLPolicy(nn.Module):
         steps: int | None = None,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
-        """Normalised unified chunks (B, H, 14) from the flow head."""
-        if self.flow is None:
+        """Normalised unified chunks (B, H, 14) from the flow head (or the MLP head). The
+        batch's ``action_mask`` ((B, H, 14) or (B, 1, 14), the robot's real dims) keeps the
+        padded dims on the path training gave them; without it every dim is taken as real."""
+        if self.flow is None and self.mlp is None:
             raise ValueError("this policy has no flow head (head='fast'); use sample_tokens")
         cond, cond_mask = self.features(batch)
         state = self.expert_state(batch, cond.device, None)
+        if self.mlp is not None:
+            return self.mlp(state, cond, cond_mask)
+        assert self.flow is not None
         b = len(state)
         noise = torch.randn((b, self.cfg.horizon, 14), generator=generator).to(cond.device)
+        mask = batch.get(MASK)
         return self.flow.sample(
-            noise.shape, state, cond, cond_mask, steps=steps or self.cfg.steps, noise=noise
+            noise.shape,
+            state,
+            cond,
+            cond_mask,
+            steps=steps or self.cfg.steps,
+            noise=noise,
+            mask=None if mask is None else mask.to(cond.device),
         )
 
     @torch.no_grad()

@@ -50,6 +50,7 @@ class TrainConfig:
     prediction: str = "aml"
     schedule: str = "beta"
     k_draws: int = 4
+    t_eps: float = 0.05  # AML's clamp of 1 - tau in the loss's denominator
     steps: int = 4  # Euler steps for validation and inference
     head: str = "flow"
     features: str = "embedded"
@@ -102,7 +103,8 @@ class TrainConfig:
         return PolicyConfig(
             image_size=image_size, native_state=native_dim,
             size=self.size, horizon=self.horizon, prediction=self.prediction,
-            schedule=self.schedule, k_draws=self.k_draws, steps=self.steps, head=self.head,
+            schedule=self.schedule, k_draws=self.k_draws, t_eps=self.t_eps, steps=self.steps,
+            head=self.head,
             features=self.features, cameras=cameras, vocabulary=vocabulary,
             state_token=self.state_token, shift=self.shift, dropout=self.dropout,
             state_dropout=self.state_dropout,
@@ -367,7 +369,7 @@ def validate(
     """Validation MAE of the sampled chunks in unified units, overall and per dataset and
     embodiment, over the valid (unmasked, in-episode) entries; also split by position (m),
     rotation (rad) and gripper."""
-    if not len(data.val_frames) or model.flow is None:
+    if not len(data.val_frames) or (model.flow is None and model.mlp is None):
         return {}
     was = model.training
     model.eval()
@@ -491,6 +493,10 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
 
         bar = tqdm(total=cfg.max_steps, initial=step, desc="train", unit="step")
     t0, seen = time.perf_counter(), 0
+    # Steps whose gradient was clipped and steps, since the last metrics row (the count stays
+    # on the device: reading it every step would synchronise a GPU).
+    clipped: torch.Tensor | int = 0
+    since = 0
     model.train()
     last = resume
     while step < cfg.max_steps:
@@ -512,6 +518,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             gnorm = nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+            clipped, since = clipped + (gnorm > cfg.clip), since + 1
             opt.step()
             if ema is not None:
                 with torch.no_grad():
@@ -525,8 +532,9 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             if metrics is not None and (step % cfg.log_every == 0 or step == cfg.max_steps):
                 rate = seen / (time.perf_counter() - t0)
                 row = {"step": step, "lr": lr_at(cfg, step - 1), "grad_norm": float(gnorm),
-                       "samples_per_s": rate,
+                       "clipped_share": float(clipped) / since, "samples_per_s": rate,
                        **{k: float(v.detach()) for k, v in losses.items()}}  # fmt: skip
+                clipped = since = 0
                 if tokenizer is not None:
                     row["fast_targets_cut"] = cut
                 metrics.write(json.dumps(row) + "\n")
