@@ -157,9 +157,15 @@ def write_table(rows: list[dict], out: Path) -> None:
             return float("nan"), float("nan"), 0
         return float(np.mean(x)), float(np.std(x)), len(x)
 
-    def episodes(v: str, h: int, n: int) -> int:
-        e = [r["episodes"] for r in rows if (_variant(r), r["horizon"], r["steps"]) == (v, h, n)]
-        return min(e) if e else 0
+    def pooled(v: str, h: int, n: int) -> str:
+        """Successes over every seed's episodes, with the 95 % Wilson interval."""
+        from abot.sim.evaluate import wilson
+
+        rs = [r for r in rows if (_variant(r), r["horizon"], r["steps"]) == (v, h, n)]
+        k = sum(round(r["success"] * r["episodes"]) for r in rs)
+        total = sum(r["episodes"] for r in rs)
+        lo, hi = wilson(k, total)
+        return f"{k}/{total}, {lo * 100:.0f}–{hi * 100:.0f} %"
 
     # Rotation MAE only where the suite rotates the hand (ALOHA; MetaWorld holds it fixed).
     keys = [("success", "success"), ("mae_pos", "MAE pos (mm)")]
@@ -171,7 +177,7 @@ def write_table(rows: list[dict], out: Path) -> None:
              "|---|---|" + "---|" * (len(keys) * len(ns) + 1)]  # fmt: skip
     for v in variants:
         for h in hs:
-            cells = [f"{m * 100:.0f} ± {s * 100:.0f} % ({k}×{episodes(v, h, n)})"
+            cells = [f"{m * 100:.0f} ± {s * 100:.0f} % ({k} seeds; {pooled(v, h, n)})"
                      for n in ns for m, s, k in [cell(v, h, n, "success")]]  # fmt: skip
             for key, _ in keys[1:]:
                 cells += [f"{m * 1e3:.2f} ± {s * 1e3:.2f}"
