@@ -41,7 +41,7 @@ test-rust: $(DEPS)
 	cargo test --workspace --release --exclude abot-py
 
 test-python: $(BUILD)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 bench: $(BUILD) ## peer benchmarks (Python) and criterion benches (Rust)
 	$(PY) benches/bench_kinematics.py
