@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--data", required=True, help="a UniACT dataset of the suite's recordings")
     ap.add_argument("--out", default="runs/ablate")
     ap.add_argument("--predictions", nargs="*", default=list(PREDICTIONS), choices=PREDICTIONS)
-    ap.add_argument("--schedules", nargs="*", default=["beta"],
+    ap.add_argument("--schedules", nargs="*", default=["beta", "logit_normal"],
                     choices=["beta", "logit_normal"])  # fmt: skip
     ap.add_argument("--t-eps", nargs="*", type=float, default=[0.05],
                     help="AML's clamp of 1 - tau (other predictions ignore it)")  # fmt: skip

@@ -25,7 +25,7 @@ class PolicyConfig:
     size: str = "small"
     horizon: int = 16
     prediction: str = "aml"
-    schedule: str = "beta"
+    schedule: str = "logit_normal"  # the trainer's default (train.py says why)
     k_draws: int = 4
     t_eps: float = 0.05
     steps: int = 4  # Euler steps at inference

@@ -48,7 +48,10 @@ class TrainConfig:
     size: str = "small"
     horizon: int = 16
     prediction: str = "aml"
-    schedule: str = "beta"
+    # Logit-normal times, not the released Beta(1.5, 1): in the recipe ablation (docs/results.md)
+    # Beta clipped 99 % of AML's steps and left it last; logit-normal gained AML and v-pred
+    # 10-17 points closed-loop and cut AML's position error from 4.5 to 2.6 mm/step.
+    schedule: str = "logit_normal"
     k_draws: int = 4
     t_eps: float = 0.05  # AML's clamp of 1 - tau in the loss's denominator
     steps: int = 4  # Euler steps for validation and inference
