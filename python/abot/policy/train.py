@@ -49,8 +49,9 @@ class TrainConfig:
     horizon: int = 16
     prediction: str = "aml"
     # Logit-normal times, not the released Beta(1.5, 1): in the recipe ablation (docs/results.md)
-    # Beta clipped 99 % of AML's steps and left it last; logit-normal gained AML and v-pred
-    # 10-17 points closed-loop and cut AML's position error from 4.5 to 2.6 mm/step.
+    # Beta clipped 99 % of AML's steps and left it last; logit-normal gained AML 17 points
+    # closed-loop on each of three seeds (v-pred 19 on average) and cut AML's position error
+    # from 4.4 to 2.5 mm/step.
     schedule: str = "logit_normal"
     k_draws: int = 4
     t_eps: float = 0.05  # AML's clamp of 1 - tau in the loss's denominator
