@@ -50,7 +50,7 @@ class TrainConfig:
     prediction: str = "aml"
     # Logit-normal times, not the released Beta(1.5, 1): in the recipe ablation (docs/results.md)
     # Beta clipped 99 % of AML's steps and left it last; logit-normal gained AML 17 points
-    # closed-loop on each of three seeds (v-pred 19 on average) and cut AML's position error
+    # closed-loop on each of three seeds (v-pred 19 on seeds 0 and 1) and cut AML's position error
     # from 4.4 to 2.5 mm/step.
     schedule: str = "logit_normal"
     k_draws: int = 4
