@@ -30,13 +30,14 @@ def _cleaning(pairs: list[str]) -> object:
 
 def _convert(args: argparse.Namespace) -> int:
     from abot.data.convert import convert
-    from abot.data.engine import Slurm
     from abot.data.plan import Reencode
     from abot.data.source import parse_source
 
     sources = [parse_source(s) for s in args.sources]
     slurm = None
     if args.slurm_partition:
+        from abot.data.engine import Slurm  # datatrove: a local run imports it later
+
         slurm = Slurm(
             partition=args.slurm_partition, time=args.slurm_time, cpus_per_task=args.slurm_cpus,
             mem_per_cpu_gb=args.slurm_mem, max_parallel=args.slurm_max_parallel,

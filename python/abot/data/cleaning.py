@@ -154,9 +154,10 @@ def garbled(text: str) -> str | None:
 def _detector(languages: tuple[str, ...]) -> Any:
     from lingua import Language, LanguageDetectorBuilder
 
-    return LanguageDetectorBuilder.from_languages(
-        *(getattr(Language, n) for n in languages)
-    ).build()
+    # Loaded lazily, the models come in as texts need them and cost more in all (2.4 s against
+    # 1.4 s here for two short instructions); the converter loads them in a helper process.
+    builder = LanguageDetectorBuilder.from_languages(*(getattr(Language, n) for n in languages))
+    return builder.with_preloaded_language_models().build()
 
 
 def is_english(text: str, cfg: CleaningConfig) -> bool:

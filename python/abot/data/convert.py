@@ -208,6 +208,17 @@ def lock(work: Path) -> IO[str]:
     return held
 
 
+def die_with_parent() -> None:
+    """Has the kernel end this (forked) process when its parent dies: a helper process would
+    otherwise outlive a killed conversion, holding its output pipes open."""
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() == 1:  # the parent died before the call
+        os._exit(1)
+
+
 class _Checker:
     """Instruction verdicts from a forked process (nothing is pickled on the way in, so any
     translate hook works): it loads the language models at once, then checks the texts that
@@ -225,7 +236,6 @@ class _Checker:
 
     def _run(self, cfg: CleaningConfig, translate: Translate | None) -> None:
         from abot.data import cleaning as cl
-        from abot.data.engine import die_with_parent
 
         die_with_parent()
         try:

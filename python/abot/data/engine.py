@@ -83,22 +83,13 @@ class FinalizeStep:
         return data
 
 
-def die_with_parent() -> None:
-    """Has the kernel end this (forked) process when its parent dies: a helper process would
-    otherwise outlive a killed conversion, holding its output pipes open."""
-    import ctypes
-    import signal
-
-    ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if os.getppid() == 1:  # the parent died before the call
-        os._exit(1)
-
-
 class _DieWithParent:
     """:func:`die_with_parent` as multiprocess's after-fork hook, for datatrove's Manager and
     pool processes (the hook registry holds its objects weakly: keep one alive)."""
 
     def __call__(self, _: object) -> None:
+        from abot.data.convert import die_with_parent
+
         die_with_parent()
 
 
