@@ -1,7 +1,7 @@
 """URDF forward kinematics cross-checked against Pinocchio 4.x on example-robot-data arms.
 
 Tolerance: position <= 1e-10 m and rotation <= 1e-10 rad on 10,000 random configurations per
-arm (the issue's bar).
+arm.
 """
 
 import os
@@ -130,28 +130,32 @@ def test_robots_dir_is_found():
     assert (robots_dir() / ARMS["panda"].urdf).is_file()
 
 
-def test_fk_releases_the_gil():
-    """While fk runs in a worker thread, the main thread keeps running Python code."""
+def _runs_beside(call) -> bool:
+    """Whether the main thread runs Python code while ``call`` runs in a worker thread. With
+    the switch interval at 1,000 s, the interpreter never takes the GIL from a thread: the
+    main thread gets it only where the worker lets go of it (or ends)."""
     import threading
-    import time
 
-    chain = Chain.from_urdf(arm_urdf("panda"), "panda_link0", "panda_hand")
-    q = rng.uniform(-1, 1, size=(1_000_000, 7))
-    span: dict[str, float] = {}
+    done: list[bool] = []
 
     def work() -> None:
-        span["start"] = time.perf_counter()
-        chain.fk(q)
-        span["end"] = time.perf_counter()
+        call()
+        done.append(True)
 
-    worker = threading.Thread(target=work)
-    ticks = []
-    worker.start()
-    while worker.is_alive():
-        ticks.append(time.perf_counter())
-    worker.join()
-    # Held for the call, the GIL would leave one gap in the ticks as long as the call itself;
-    # released, the main thread ticks all along it (gaps are scheduler slices).
-    inside = [span["start"]] + [t for t in ticks if span["start"] < t < span["end"]] + [span["end"]]
-    largest_gap = max(b - a for a, b in zip(inside, inside[1:], strict=False))
-    assert largest_gap < 0.5 * (span["end"] - span["start"])
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1000.0)
+    try:
+        worker = threading.Thread(target=work)
+        worker.start()  # returns once the worker has started and let go of the GIL
+        beside = not done
+        worker.join()
+    finally:
+        sys.setswitchinterval(old)
+    return beside
+
+
+def test_fk_releases_the_gil():
+    chain = Chain.from_urdf(arm_urdf("panda"), "panda_link0", "panda_hand")
+    q = rng.uniform(-1, 1, size=(200_000, 7))
+    assert _runs_beside(lambda: chain.fk(q))
+    assert not _runs_beside(lambda: sum(range(2_000_000)))  # pure Python keeps the GIL

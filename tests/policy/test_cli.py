@@ -38,7 +38,25 @@ def test_demo_runs_end_to_end_at_toy_scale(tmp_path, capsys):
     assert summary["closed_loop"]["overall"]["episodes"] == 1
     assert (out / "loss_curves.png").is_file() and list((out / "sampling").glob("*.png"))
     assert list((out / "eval" / "videos").glob("*.gif"))
-    assert main(args) == 0  # a rerun reuses every finished stage
+    # A rerun reuses every finished stage: the recording, the conversion, the checkpoints and
+    # the evaluated episodes are not written again, and no file but the run's summary (its
+    # times) changes.
+    files = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in out.rglob("*") if f.is_file()}
+    capsys.readouterr()
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert f"{out / 'data' / 'metaworld'} is complete; kept" in text
+    assert f"{out / 'data' / 'uniact'} is complete; kept" in text
+    again = {f: (f.stat().st_mtime_ns, f.read_bytes()) for f in out.rglob("*") if f.is_file()}
+    assert again.keys() == files.keys()
+    kept = ("data/", "train/checkpoints/", "eval/videos/", "eval/results")
+    assert any(str(f.relative_to(out)).startswith(kept[3]) for f in files)
+    for f, (mtime, data) in files.items():
+        name = str(f.relative_to(out))
+        if name != "demo_summary.json":
+            assert again[f][1] == data, name
+        if name.startswith(kept):
+            assert again[f][0] == mtime, name
     assert main([*args, "--cameras", "corner=main"]) == 2  # not what that folder recorded
     assert "was recorded with ['corner', 'behindGripper']" in capsys.readouterr().err
     assert main([*args, "--seed", "1"]) == 2  # nor any other recording setting

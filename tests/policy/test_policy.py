@@ -259,8 +259,31 @@ def test_fast_and_flow_heads_train_together(mw_uniact, tmp_path):
     rows = [json.loads(x) for x in (tmp_path / "both" / "metrics.jsonl").read_text().splitlines()]
     assert all("fast" in r and "flow" in r for r in rows if "loss" in r)
     fast = [r["validation_fast"] for r in rows if "validation_fast" in r][-1]
-    assert fast["chunks"] == 16 and 0 <= fast["decode_failures"] <= 16  # counted, not hidden
+    assert fast["chunks"] == 16 and "decode_failures" in fast  # counted: see the next test
     assert (ckpt / "fast_tokenizer" / "tokenizer.json").is_file()
+
+
+def test_fast_validation_counts_the_chunks_that_do_not_decode(mw_uniact, tmp_path):
+    # A stand-in head that answers one chunk in four with a sequence that cannot decode and the
+    # rest with the tokenizer's own encoding of the truth: exactly those must be counted as
+    # failures, and the MAE over the others is FAST's quantisation error alone.
+    from abot.policy.train import Data, validate_fast
+    from abot_core.fast import FastTokenizer
+
+    cfg = _cfg(mw_uniact, tmp_path / "fast", head="fast", max_steps=1, fast_vocab=256)
+    train(cfg)
+    tok = FastTokenizer.load(tmp_path / "fast" / "fast_tokenizer")
+    data = Data(cfg, 0, 1)
+
+    class Answers(torch.nn.Module):
+        def sample_tokens(self, batch):
+            codes = tok.encode(batch["action"].double().numpy())
+            bad = [tok.bpe_vocab_size + 5] * 3
+            return [bad if i % 4 == 0 else c for i, c in enumerate(codes)]
+
+    fast = validate_fast(Answers(), data, cfg, tok)
+    assert fast["chunks"] == 16 and fast["decode_failures"] == 4
+    assert 0 < fast["mae"] < 0.05
 
 
 def test_sft_starts_from_a_checkpoint(mw_uniact, tmp_path):
@@ -288,8 +311,9 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     )
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-         "--master_port", "29517", str(script)],
+        # --standalone: a rendezvous on a free local port (a fixed one can be taken)
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+         str(script)],
         check=True, env=env, cwd=ROOT, timeout=300,
     )  # fmt: skip
     from safetensors.torch import load_file
