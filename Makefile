@@ -15,7 +15,7 @@ export HF_HUB_OFFLINE := 1
 # Headless MuJoCo rendering (libegl ships with the system; osmesa would need libosmesa6).
 export MUJOCO_GL ?= egl
 
-.PHONY: help demo test test-rust test-python bench lint fuzz clean
+.PHONY: help demo test test-rust test-python wheel bench lint fuzz clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -42,6 +42,18 @@ test-rust: $(DEPS)
 
 test-python: $(BUILD)
 	$(PY) -m pytest -q --durations=15
+
+# The wheel users get, installed into an empty virtual environment (its only dependency, numpy,
+# comes from PyPI): the command must start, and a command whose extra is missing must say so.
+wheel: $(BUILD) ## build the wheel and check it installs and runs in an empty venv
+	rm -rf target/wheels target/wheel-venv
+	maturin build --release --quiet --interpreter $(PY) -o target/wheels
+	python3 -m venv target/wheel-venv
+	target/wheel-venv/bin/pip install -q --no-cache-dir target/wheels/abot-*.whl
+	target/wheel-venv/bin/abot --help >/dev/null
+	target/wheel-venv/bin/python -c "import abot, abot_core; print('abot', abot.__version__)"
+	! target/wheel-venv/bin/abot convert libero:target/none --out target/x 2>target/wheel-err
+	grep -q "pip install 'abot\[data\]'" target/wheel-err
 
 bench: $(BUILD) ## peer benchmarks (Python) and criterion benches (Rust)
 	$(PY) benches/bench_kinematics.py

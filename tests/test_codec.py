@@ -1,8 +1,8 @@
 """abot_core.codec: statistics against numpy on pooled data, normalisation, dual-arm padding.
 
 Tolerances: count/mean/std/min/max ≤ 1e-9 relative to numpy (they pool exactly); quantiles within
-1e-4 of each dimension's range (the issue's bar for a bounded-memory sketch; the sketch
-guarantees 3.1e-5); normalise round trips ≤ 1e-6 (the issue's bar; observed ≈ 1e-15).
+1e-4 of each dimension's range (the bar for a bounded-memory sketch; the sketch
+guarantees 3.1e-5); normalise round trips ≤ 1e-6 (observed ≈ 1e-15).
 """
 
 import json

@@ -1,6 +1,6 @@
 """abot_core.kinematics pose deltas, cross-checked against scipy's Rotation algebra.
 
-Tolerance: 1e-12 absolute for deltas; 1e-9 for re-integrating 1,000 steps (the issue's bar).
+Tolerance: 1e-12 absolute for deltas; 1e-9 for re-integrating 1,000 steps.
 """
 
 import numpy as np

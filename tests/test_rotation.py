@@ -1,6 +1,6 @@
 """abot_core.rotation cross-checked against scipy.spatial.transform.Rotation (scipy 1.17).
 
-Tolerance: 1e-12 absolute everywhere (the issue's bar); the small-angle cases also check
+Tolerance: 1e-12 absolute everywhere; the small-angle cases also check
 relative accuracy, since an absolute bar says nothing about a 1e-300 rad rotation.
 """
 

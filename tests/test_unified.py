@@ -1,7 +1,7 @@
 """Action specs and the unified 14-D action space, checked against scipy's Rotation algebra.
 
 Tolerances: unified actions ≤ 1e-12 against an independent scipy computation; native → unified →
-native round trips ≤ 1e-9 (the issue's bar).
+native round trips ≤ 1e-9.
 """
 
 import numpy as np

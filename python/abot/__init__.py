@@ -1,3 +1,5 @@
 """ABot: one action space for many robots, and the ABot-M0 action expert trained on it."""
 
-__version__ = "0.1.0"
+from abot_core import __version__
+
+__all__ = ["__version__"]

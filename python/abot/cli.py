@@ -178,6 +178,15 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+# The extra (pyproject.toml) that brings each top-level module a command may miss.
+EXTRAS = {
+    "data": {"pyarrow", "pandas", "av", "PIL", "lingua", "datatrove", "loguru", "multiprocess",
+             "matplotlib", "tqdm", "torch"},
+    "train": {"torchvision", "safetensors", "transformers"},
+    "sim": {"lerobot", "metaworld", "gym_aloha", "mujoco", "dm_control", "scipy", "datasets"},
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``abot``; returns the exit status."""
     parser = argparse.ArgumentParser(prog="abot", description=__doc__)
@@ -362,7 +371,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"abot: error: {e}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as e:
-        hint = " (pip install pin==4.1.0)" if e.name == "pinocchio" else ""
+        root = (e.name or "").split(".")[0]
+        extra = next((x for x, mods in EXTRAS.items() if root in mods), None)
+        hint = f" (abot {args.command} needs: pip install 'abot[{extra}]')" if extra else ""
+        if root == "pinocchio":
+            hint = " (the check against Pinocchio needs: pip install pin==4.1.0)"
         print(f"abot: error: {e}{hint}", file=sys.stderr)
         return 2
     return 2

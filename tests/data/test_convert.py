@@ -166,7 +166,7 @@ def test_statistics_equal_numpy_on_the_pooled_frames(mix):
             assert st["std"][j] == pytest.approx(x.std(), abs=1e-12)
             assert (st["min"][j], st["max"][j]) == (x.min(), x.max())
             for key, q in (("q01", 0.01), ("q50", 0.5), ("q99", 0.99)):
-                # The sketch's documented bound: 3.1e-5 of the range (issue bar 1e-4).
+                # The sketch's documented bound: 3.1e-5 of the range (the bar: 1e-4).
                 assert abs(st[key][j] - np.quantile(x, q)) <= 3.1e-5 * span + 1e-15
     emb = stats["embodiments"]["franka_panda_osc"]["action"].to_dict()
     assert emb["count"] == groups["libero"].to_dict()["count"]
