@@ -50,15 +50,25 @@ def main() -> None:
     ap.add_argument("--data", required=True, help="a UniACT dataset of the suite's recordings")
     ap.add_argument("--out", default="runs/ablate")
     ap.add_argument("--predictions", nargs="*", default=list(PREDICTIONS), choices=PREDICTIONS)
-    ap.add_argument("--schedules", nargs="*", default=["beta", "logit_normal"],
-                    choices=["beta", "logit_normal"])  # fmt: skip
-    ap.add_argument("--t-eps", nargs="*", type=float, default=[0.05],
-                    help="AML's clamp of 1 - tau (other predictions ignore it)")  # fmt: skip
+    ap.add_argument(
+        "--schedules", nargs="*", default=["beta", "logit_normal"], choices=["beta", "logit_normal"]
+    )
+    ap.add_argument(
+        "--t-eps",
+        nargs="*",
+        type=float,
+        default=[0.05],
+        help="AML's clamp of 1 - tau (other predictions ignore it)",
+    )
     ap.add_argument("--horizons", nargs="*", type=int, default=[16, 30])
     ap.add_argument("--steps", nargs="*", type=int, default=[2, 4, 10])
     ap.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
-    ap.add_argument("--tasks", nargs="*", help="default: MetaWorld's door-open, drawer-close and "
-                    "window-close (what the demo's policy solves); ALOHA's two")  # fmt: skip
+    ap.add_argument(
+        "--tasks",
+        nargs="*",
+        help="default: MetaWorld's door-open, drawer-close and "
+        "window-close (what the demo's policy solves); ALOHA's two",
+    )
     ap.add_argument("--episodes", type=int, default=10, help="per task and N")
     ap.add_argument("--size", default="tiny")
     ap.add_argument("--train-steps", type=int, default=600)
@@ -75,8 +85,11 @@ def main() -> None:
         args.size, args.train_steps, args.batch_size, device = "small", 1500, 64, "cuda"
         args.workers = max(args.workers, 14)  # closed loop runs on the CPU cores beside it
     if not args.tasks:
-        args.tasks = (["door-open-v3", "drawer-close-v3", "window-close-v3"]
-                      if args.suite == "metaworld" else ["transfer-cube", "insertion"])  # fmt: skip
+        args.tasks = (
+            ["door-open-v3", "drawer-close-v3", "window-close-v3"]
+            if args.suite == "metaworld"
+            else ["transfer-cube", "insertion"]
+        )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = out / "results.jsonl"
@@ -85,10 +98,22 @@ def main() -> None:
         for line in results.read_text().splitlines():
             r = json.loads(line)
             done[_key(r)] = r
-    base = TrainConfig(data=args.data, size=args.size, k_draws=2, batch_size=args.batch_size,
-                       max_steps=args.train_steps, lr=5e-4, min_lr=2e-5, warmup=50, ema=0.99,
-                       val_every=10**9, ckpt_every=args.train_steps, progress=False,
-                       log_every=50, device=device)  # fmt: skip
+    base = TrainConfig(
+        data=args.data,
+        size=args.size,
+        k_draws=2,
+        batch_size=args.batch_size,
+        max_steps=args.train_steps,
+        lr=5e-4,
+        min_lr=2e-5,
+        warmup=50,
+        ema=0.99,
+        val_every=10**9,
+        ckpt_every=args.train_steps,
+        progress=False,
+        log_every=50,
+        device=device,
+    )
     # Seeds outermost: a run cut short still holds every variant for the seeds it finished.
     # Schedule and t_eps do not apply to the MLP, t_eps only to AML.
     cells = []
@@ -106,19 +131,40 @@ def main() -> None:
         name = pred if pred == "mlp" else f"{pred}_{sch}" + (f"_te{te:g}" if pred == "aml" else "")
         run = out / f"{name}_h{h}_s{seed}"
         head = {"prediction": "aml", "head": "mlp"} if pred == "mlp" else {"prediction": pred}
-        cfg = replace(base, out=str(run), horizon=h, seed=seed, t_eps=te,
-                      schedule="beta" if sch == "-" else sch, **head)  # fmt: skip
+        cfg = replace(
+            base,
+            out=str(run),
+            horizon=h,
+            seed=seed,
+            t_eps=te,
+            schedule="beta" if sch == "-" else sch,
+            **head,
+        )
         ckpt = train(cfg)
         clip = clipped_share(run / "metrics.jsonl")
         for n in todo:
-            s = closed_loop(ckpt, args.suite, tuple(args.tasks), args.episodes,
-                            run / f"eval_n{n}", steps=n, seed=seed, workers=args.workers,
-                            progress=False)  # fmt: skip
+            s = closed_loop(
+                ckpt,
+                args.suite,
+                tuple(args.tasks),
+                args.episodes,
+                run / f"eval_n{n}",
+                steps=n,
+                seed=seed,
+                workers=args.workers,
+                progress=False,
+            )
             mae = validation_mae(ckpt, steps=n)["overall"]
-            r = {**cell, "steps": n, "success": s["overall"]["rate"],
-                 "episodes": s["overall"]["episodes"], "mae_pos": mae["mae_pos"],
-                 "mae_rot": mae["mae_rot"], "mae_grip": mae["mae_grip"],
-                 "clipped_share": clip}  # fmt: skip
+            r = {
+                **cell,
+                "steps": n,
+                "success": s["overall"]["rate"],
+                "episodes": s["overall"]["episodes"],
+                "mae_pos": mae["mae_pos"],
+                "mae_rot": mae["mae_rot"],
+                "mae_grip": mae["mae_grip"],
+                "clipped_share": clip,
+            }
             print(json.dumps(r), flush=True)
             with results.open("a") as f:
                 f.write(json.dumps(r) + "\n")
@@ -128,8 +174,14 @@ def main() -> None:
 
 def _key(r: dict) -> tuple:
     # Rows written before schedule and t_eps were factors ran Beta times and t_eps 0.05.
-    return (r["prediction"], r.get("schedule", "beta"), r.get("t_eps", 0.05), r["horizon"],
-            r["seed"], r["steps"])  # fmt: skip
+    return (
+        r["prediction"],
+        r.get("schedule", "beta"),
+        r.get("t_eps", 0.05),
+        r["horizon"],
+        r["seed"],
+        r["steps"],
+    )
 
 
 def _variant(r: dict) -> str:
@@ -151,8 +203,11 @@ def write_table(rows: list[dict], out: Path) -> None:
     ns = sorted({r["steps"] for r in rows})
 
     def cell(v: str, h: int, n: int, key: str) -> tuple[float, float, int]:
-        x = [r[key] for r in rows
-             if (_variant(r), r["horizon"], r["steps"]) == (v, h, n) and key in r]  # fmt: skip
+        x = [
+            r[key]
+            for r in rows
+            if (_variant(r), r["horizon"], r["steps"]) == (v, h, n) and key in r
+        ]
         if not x:
             return float("nan"), float("nan"), 0
         return float(np.mean(x)), float(np.std(x)), len(x)
@@ -171,17 +226,23 @@ def write_table(rows: list[dict], out: Path) -> None:
     keys = [("success", "success"), ("mae_pos", "MAE pos (mm)")]
     if all("mae_rot" in r for r in rows) and any(r["mae_rot"] > 0 for r in rows):
         keys.append(("mae_rot", "MAE rot (mrad)"))
-    lines = ["| variant | chunk | "
-             + " | ".join(f"{title} N={n}" for _, title in keys for n in ns)
-             + " | clipped steps |",
-             "|---|---|" + "---|" * (len(keys) * len(ns) + 1)]  # fmt: skip
+    lines = [
+        "| variant | chunk | "
+        + " | ".join(f"{title} N={n}" for _, title in keys for n in ns)
+        + " | clipped steps |",
+        "|---|---|" + "---|" * (len(keys) * len(ns) + 1),
+    ]
     for v in variants:
         for h in hs:
-            cells = [f"{m * 100:.0f} ± {s * 100:.0f} % ({k} seeds; {pooled(v, h, n)})"
-                     for n in ns for m, s, k in [cell(v, h, n, "success")]]  # fmt: skip
+            cells = [
+                f"{m * 100:.0f} ± {s * 100:.0f} % ({k} seeds; {pooled(v, h, n)})"
+                for n in ns
+                for m, s, k in [cell(v, h, n, "success")]
+            ]
             for key, _ in keys[1:]:
-                cells += [f"{m * 1e3:.2f} ± {s * 1e3:.2f}"
-                          for m, s, _ in (cell(v, h, n, key) for n in ns)]  # fmt: skip
+                cells += [
+                    f"{m * 1e3:.2f} ± {s * 1e3:.2f}" for m, s, _ in (cell(v, h, n, key) for n in ns)
+                ]
             m, s, k = cell(v, h, ns[0], "clipped_share")
             cells.append(f"{m * 100:.0f} %" if k else "-")
             lines.append(f"| {v} | {h} | " + " | ".join(cells) + " |")
@@ -194,10 +255,22 @@ def write_table(rows: list[dict], out: Path) -> None:
         for ax, h in zip(row, hs, strict=True):
             for v in variants:
                 m = [cell(v, h, n, key) for n in ns]
-                ax.errorbar(ns, [x[0] * unit for x in m], yerr=[x[1] * unit for x in m],
-                            marker="o", capsize=3, label=v)  # fmt: skip
-            ax.set(xscale="log", xticks=ns, xticklabels=[str(n) for n in ns],
-                   xlabel="Euler steps N", ylabel=label, title=f"chunk {h}")  # fmt: skip
+                ax.errorbar(
+                    ns,
+                    [x[0] * unit for x in m],
+                    yerr=[x[1] * unit for x in m],
+                    marker="o",
+                    capsize=3,
+                    label=v,
+                )
+            ax.set(
+                xscale="log",
+                xticks=ns,
+                xticklabels=[str(n) for n in ns],
+                xlabel="Euler steps N",
+                ylabel=label,
+                title=f"chunk {h}",
+            )
             if key == "success":
                 ax.set_ylim(0, 1)
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())

@@ -95,8 +95,13 @@ def main() -> None:
     parser.add_argument("--fixtures", type=Path, default=Path(tempfile.gettempdir()) / "abot-bench")
     parser.add_argument("--baseline", default=BASELINE, help="git revision of the old converter")
     parser.add_argument("--repeat", type=int, default=3, help="runs of the new converter")
-    parser.add_argument("--only", choices=sorted(FIXTURES), nargs="*", default=sorted(FIXTURES),
-                        help="fixtures to run (default: all)")  # fmt: skip
+    parser.add_argument(
+        "--only",
+        choices=sorted(FIXTURES),
+        nargs="*",
+        default=sorted(FIXTURES),
+        help="fixtures to run (default: all)",
+    )
     args = parser.parse_args()
     args.fixtures.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix="abot-bench-convert-"))

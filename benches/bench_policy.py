@@ -29,7 +29,7 @@ def batch(b: int, device: str) -> dict:
         "camera_mask": torch.ones(b, 1, dtype=torch.bool),
         "observation.images.main": torch.randint(
             0, 255, (b, 3, 64, 64), generator=g, dtype=torch.uint8
-        ).to(device),  # fmt: skip
+        ).to(device),
         "action": torch.randn(b, 16, 14, generator=g).to(device),
         "action_mask": torch.ones(b, 16, 14, dtype=torch.bool).to(device),
     }
@@ -45,9 +45,11 @@ def main() -> None:
     args = ap.parse_args()
     dev = args.device
     sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
-    print(f"# {time.strftime('%Y-%m-%d %H:%M')} {platform.node()} {platform.processor()} "
-          f"torch {torch.__version__} threads {torch.get_num_threads()} device {dev} "
-          f"bf16 {args.bf16}")  # fmt: skip
+    print(
+        f"# {time.strftime('%Y-%m-%d %H:%M')} {platform.node()} {platform.processor()} "
+        f"torch {torch.__version__} threads {torch.get_num_threads()} device {dev} "
+        f"bf16 {args.bf16}"
+    )
     print("| size | parameters | N = 2 (ms) | N = 4 (ms) | N = 10 (ms) |")
     print("|---|---|---|---|---|")
     one = batch(1, dev)
@@ -74,8 +76,9 @@ def main() -> None:
     for size in args.train_sizes:
         for k in (2, 4):
             torch.manual_seed(0)
-            m = AMLPolicy(PolicyConfig(size=size, cameras=("main",), vocabulary=("push",),
-                                       k_draws=k)).to(dev)  # fmt: skip
+            m = AMLPolicy(
+                PolicyConfig(size=size, cameras=("main",), vocabulary=("push",), k_draws=k)
+            ).to(dev)
             opt = torch.optim.AdamW(m.parameters(), lr=1e-4)
 
             def step(m=m, opt=opt):

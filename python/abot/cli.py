@@ -39,15 +39,23 @@ def _convert(args: argparse.Namespace) -> int:
         from abot.data.engine import Slurm  # datatrove: a local run imports it later
 
         slurm = Slurm(
-            partition=args.slurm_partition, time=args.slurm_time, cpus_per_task=args.slurm_cpus,
-            mem_per_cpu_gb=args.slurm_mem, max_parallel=args.slurm_max_parallel,
+            partition=args.slurm_partition,
+            time=args.slurm_time,
+            cpus_per_task=args.slurm_cpus,
+            mem_per_cpu_gb=args.slurm_mem,
+            max_parallel=args.slurm_max_parallel,
             env_command=args.slurm_env,
-        )  # fmt: skip
+        )
     convert(
-        sources, args.out, cleaning=_cleaning(args.clean), workers=args.workers,  # type: ignore[arg-type]
+        sources,
+        args.out,
+        cleaning=_cleaning(args.clean),
+        workers=args.workers,  # type: ignore[arg-type]
         reencode=Reencode(args.reencode, args.codec) if args.reencode else None,
-        copy_videos=args.copy_videos, episodes_per_task=args.episodes_per_task, slurm=slurm,
-    )  # fmt: skip
+        copy_videos=args.copy_videos,
+        episodes_per_task=args.episodes_per_task,
+        slurm=slurm,
+    )
     return 0
 
 
@@ -143,8 +151,10 @@ def _train(args: argparse.Namespace) -> int:
     if args.config in RECIPES:
         cfg = RECIPES[args.config]
     elif Path(args.config).is_file():
-        cfg = override(TrainConfig(), [f"{k}={_flat(v)}" for k, v in json.loads(
-            Path(args.config).read_text()).items()])  # fmt: skip
+        cfg = override(
+            TrainConfig(),
+            [f"{k}={_flat(v)}" for k, v in json.loads(Path(args.config).read_text()).items()],
+        )
     else:
         raise ValueError(f"--config {args.config!r}: not a recipe {sorted(RECIPES)} or a file")
     cfg = override(cfg, args.set)
@@ -162,10 +172,18 @@ def _closed_loop(args: argparse.Namespace, checkpoint: str, **extra: object) -> 
     from abot.policy.evaluate import closed_loop
 
     closed_loop(
-        checkpoint, args.suite, tuple(args.tasks or ()) or None, args.episodes, args.out,
-        steps=args.steps, execute=args.execute, seed=args.seed, videos=args.videos,
-        workers=args.workers, **extra,
-    )  # fmt: skip
+        checkpoint,
+        args.suite,
+        tuple(args.tasks or ()) or None,
+        args.episodes,
+        args.out,
+        steps=args.steps,
+        execute=args.execute,
+        seed=args.seed,
+        videos=args.videos,
+        workers=args.workers,
+        **extra,
+    )
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -180,8 +198,19 @@ def _eval(args: argparse.Namespace) -> int:
 
 # The extra (pyproject.toml) that brings each top-level module a command may miss.
 EXTRAS = {
-    "data": {"pyarrow", "pandas", "av", "PIL", "lingua", "datatrove", "loguru", "multiprocess",
-             "matplotlib", "tqdm", "torch"},
+    "data": {
+        "pyarrow",
+        "pandas",
+        "av",
+        "PIL",
+        "lingua",
+        "datatrove",
+        "loguru",
+        "multiprocess",
+        "matplotlib",
+        "tqdm",
+        "torch",
+    },
     "train": {"torchvision", "safetensors", "transformers"},
     "sim": {"lerobot", "metaworld", "gym_aloha", "mujoco", "dm_control", "scipy", "datasets"},
 }
@@ -350,9 +379,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             tasks = tuple(args.tasks or TRAIN_TASKS)
             out = args.out or ("runs/demo-state" if args.state else "runs/demo")
             cameras = parse_cameras(args.cameras) if args.cameras is not None else None
-            return run(out, args.episodes, args.eval_episodes, args.seed, args.workers,
-                       args.set, tasks, state=args.state, noise=args.noise,
-                       cameras=cameras)  # fmt: skip
+            return run(
+                out,
+                args.episodes,
+                args.eval_episodes,
+                args.seed,
+                args.workers,
+                args.set,
+                tasks,
+                state=args.state,
+                noise=args.noise,
+                cameras=cameras,
+            )
         if args.command == "fk-demo":
             from abot.fk_demo import run as fk_run
 

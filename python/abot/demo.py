@@ -60,10 +60,18 @@ def plot_losses(metrics: Path, out: Path) -> Path:
     axes[0].legend()
     if val:
         for key in ("mae_pos", "mae_grip"):
-            axes[1].plot([r["step"] for r in val], [r["validation"]["overall"][key] for r in val],
-                         marker="o", label=key)  # fmt: skip
-    axes[1].set(yscale="log", xlabel="step", ylabel="MAE (m / gripper 0-1)",
-                title="validation MAE (unified units)")  # fmt: skip
+            axes[1].plot(
+                [r["step"] for r in val],
+                [r["validation"]["overall"][key] for r in val],
+                marker="o",
+                label=key,
+            )
+    axes[1].set(
+        yscale="log",
+        xlabel="step",
+        ylabel="MAE (m / gripper 0-1)",
+        title="validation MAE (unified units)",
+    )
     axes[1].legend()
     fig.tight_layout()
     path = out / "loss_curves.png"
@@ -81,8 +89,9 @@ def parse_cameras(items: Sequence[str]) -> dict[str, str]:
         sim, _, name = item.partition("=")
         name = name or sim
         if sim not in SIM_CAMERAS:
-            raise ValueError(f"cameras[{i}]: {sim!r} is not a MetaWorld camera; one of "
-                             f"{', '.join(SIM_CAMERAS)}")  # fmt: skip
+            raise ValueError(
+                f"cameras[{i}]: {sim!r} is not a MetaWorld camera; one of {', '.join(SIM_CAMERAS)}"
+            )
         if sim in cameras or name in cameras.values():
             raise ValueError(f"cameras[{i}]: {item!r} repeats a camera or a name")
         cameras[sim] = name
@@ -120,24 +129,46 @@ def run(
     if state and cameras:
         raise ValueError("cameras: --state records no images; leave --cameras out")
     cameras = {} if state else dict(cameras or CAMERAS)
-    _stage(f"1. record {len(tasks)} MetaWorld tasks with the scripted experts "
-           f"({episodes} episodes per task)")  # fmt: skip
+    _stage(
+        f"1. record {len(tasks)} MetaWorld tasks with the scripted experts "
+        f"({episodes} episodes per task)"
+    )
     t = time.perf_counter()
     if (raw / META_SIM).is_file():
         meta = json.loads((raw / META_SIM).read_text())
-        recorded = {"tasks": list(meta["per_task"]), "cameras": meta["cameras"],
-                    "seed": meta["seed"], "noise": meta.get("noise", 0.0),
-                    "episodes": max(c["attempted"] for c in meta["per_task"].values())}  # fmt: skip
-        wanted = {"tasks": list(tasks), "cameras": list(cameras), "seed": seed, "noise": noise,
-                  "episodes": episodes}  # fmt: skip
+        recorded = {
+            "tasks": list(meta["per_task"]),
+            "cameras": meta["cameras"],
+            "seed": meta["seed"],
+            "noise": meta.get("noise", 0.0),
+            "episodes": max(c["attempted"] for c in meta["per_task"].values()),
+        }
+        wanted = {
+            "tasks": list(tasks),
+            "cameras": list(cameras),
+            "seed": seed,
+            "noise": noise,
+            "episodes": episodes,
+        }
         for key, value in wanted.items():
             if recorded[key] != value:
-                raise ValueError(f"{key}: {raw} was recorded with {recorded[key]}, not {value}; "
-                                 "choose another --out")  # fmt: skip
+                raise ValueError(
+                    f"{key}: {raw} was recorded with {recorded[key]}, not {value}; "
+                    "choose another --out"
+                )
         print(f"{raw} is complete; kept")
     else:
-        record("metaworld", list(tasks), episodes, raw, cameras=list(cameras), size=64,
-               seed=seed, noise=noise, workers=workers)  # fmt: skip
+        record(
+            "metaworld",
+            list(tasks),
+            episodes,
+            raw,
+            cameras=list(cameras),
+            size=64,
+            seed=seed,
+            noise=noise,
+            workers=workers,
+        )
     times["record"] = time.perf_counter() - t
     _stage("2. convert to UniACT")
     t = time.perf_counter()
@@ -152,8 +183,9 @@ def run(
     times["convert"] = time.perf_counter() - t
     _stage("3. sampling diagnostics")
     ds = UniActDataset(uni, cameras=())
-    for path in write_report(FrameIndex.from_dataset(ds), list(ds.meta["embodiments"]),
-                             out / "sampling").values():  # fmt: skip
+    for path in write_report(
+        FrameIndex.from_dataset(ds), list(ds.meta["embodiments"]), out / "sampling"
+    ).values():
         print(path)
     inputs = "privileged state" if state else "image"
     _stage(f"4. train the small AML policy ({inputs} + proprioception + instruction)")
@@ -171,21 +203,34 @@ def run(
     mae = validation_mae(ckpt)
     print("validation MAE on held-out episodes (unified units):")
     print(mae_table(mae))
-    summary = closed_loop(ckpt, "metaworld", tuple(tasks), eval_episodes, out / "eval",
-                          seed=seed, videos=0 if state else 1, workers=workers,
-                          progress=False)  # fmt: skip
+    summary = closed_loop(
+        ckpt,
+        "metaworld",
+        tuple(tasks),
+        eval_episodes,
+        out / "eval",
+        seed=seed,
+        videos=0 if state else 1,
+        workers=workers,
+        progress=False,
+    )
     times["evaluate"] = time.perf_counter() - t
     _stage("6. plots and summary")
     loss_png = plot_losses(Path(cfg.out) / "metrics.jsonl", out)
     result: dict[str, Any] = {
-        "closed_loop": summary, "validation_mae": mae, "checkpoint": str(ckpt),
-        "seconds": {**times, "total": time.perf_counter() - t0}, "config": cfg.__dict__,
-    }  # fmt: skip
+        "closed_loop": summary,
+        "validation_mae": mae,
+        "checkpoint": str(ckpt),
+        "seconds": {**times, "total": time.perf_counter() - t0},
+        "config": cfg.__dict__,
+    }
     (out / "demo_summary.json").write_text(json.dumps(result, indent=1, default=str))
     gifs = "" if state else f", {out / 'eval' / 'videos'}/*.gif"
     print(f"plots: {loss_png}, {out / 'sampling'}/*.png{gifs}")
-    print(f"\nclosed-loop success ({eval_episodes} evaluation episodes per task, "
-          "seeds disjoint from the recorded ones):")  # fmt: skip
+    print(
+        f"\nclosed-loop success ({eval_episodes} evaluation episodes per task, "
+        "seeds disjoint from the recorded ones):"
+    )
     print(table(summary))
     secs = ", ".join(f"{k} {v / 60:.1f} min" for k, v in result["seconds"].items())
     print(f"\ntime: {secs}")

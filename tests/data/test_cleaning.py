@@ -137,9 +137,12 @@ def test_a_long_task_keeps_its_episodes_end_to_end(tmp_path):
     tasks = ("put the bowl on the plate", "open the top drawer", "stack the red block on the cup")
     # Task 2 (episodes 2, 5, 8, 11, 14) takes four times as long; episode 11 is its outlier.
     root = write_libero(
-        tmp_path / "mixed", episodes=15, tasks=tasks, size=16,
+        tmp_path / "mixed",
+        episodes=15,
+        tasks=tasks,
+        size=16,
         length=lambda e: 200 if e == 11 else (60 + e % 4 if e % 3 == 2 else 15 + e % 3),
-    )  # fmt: skip
+    )
     report = convert([Source.from_preset("libero", root)], tmp_path / "out", workers=1)
     d = report.to_dict()["datasets"]["mixed"]
     assert d["dropped_by"] == {cl.ABNORMAL_LENGTH: 1} and d["kept"] == 14

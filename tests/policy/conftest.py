@@ -11,8 +11,16 @@ def mw_uniact(tmp_path_factory):
     from abot.sim.record import record
 
     root = tmp_path_factory.mktemp("policy_data")
-    record("metaworld", ["reach-v3", "button-press-topdown-v3"], 3, root / "raw",
-           cameras=["corner"], size=32, seed=5, workers=2, progress=False)  # fmt: skip
-    convert([parse_source(f"metaworld:{root / 'raw'}")], root / "uniact", workers=1,
-            progress=False)  # fmt: skip
+    record(
+        "metaworld",
+        ["reach-v3", "button-press-topdown-v3"],
+        3,
+        root / "raw",
+        cameras=["corner"],
+        size=32,
+        seed=5,
+        workers=2,
+        progress=False,
+    )
+    convert([parse_source(f"metaworld:{root / 'raw'}")], root / "uniact", workers=1, progress=False)
     return root / "uniact"

@@ -8,8 +8,18 @@ import pytest
 from abot.cli import main
 from abot.demo import parse_cameras
 
-TINY = ["--set", "size=tiny", "--set", "batch_size=8", "--set", "k_draws=1", "--set",
-        "val_frames=16", "--set", "progress=false"]  # fmt: skip
+TINY = [
+    "--set",
+    "size=tiny",
+    "--set",
+    "batch_size=8",
+    "--set",
+    "k_draws=1",
+    "--set",
+    "val_frames=16",
+    "--set",
+    "progress=false",
+]
 
 
 def test_train_then_eval(mw_uniact, tmp_path, capsys):
@@ -29,8 +39,22 @@ def test_train_then_eval(mw_uniact, tmp_path, capsys):
 
 def test_demo_runs_end_to_end_at_toy_scale(tmp_path, capsys):
     out = tmp_path / "demo"
-    args = ["demo", "--out", str(out), "--episodes", "2", "--eval-episodes", "1", "--tasks",
-            "reach-v3", *TINY, "--set", "max_steps=3", "--set", "workers=0"]  # fmt: skip
+    args = [
+        "demo",
+        "--out",
+        str(out),
+        "--episodes",
+        "2",
+        "--eval-episodes",
+        "1",
+        "--tasks",
+        "reach-v3",
+        *TINY,
+        "--set",
+        "max_steps=3",
+        "--set",
+        "workers=0",
+    ]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "closed-loop success" in text and "reach-v3" in text and "validation MAE" in text
@@ -78,8 +102,23 @@ def test_demo_cameras_are_checked(capsys):
 
 def test_state_demo_runs_without_cameras(tmp_path, capsys):
     out = tmp_path / "demo-state"
-    args = ["demo", "--state", "--out", str(out), "--episodes", "2", "--eval-episodes", "1",
-            "--tasks", "reach-v3", *TINY, "--set", "max_steps=3", "--set", "workers=0"]  # fmt: skip
+    args = [
+        "demo",
+        "--state",
+        "--out",
+        str(out),
+        "--episodes",
+        "2",
+        "--eval-episodes",
+        "1",
+        "--tasks",
+        "reach-v3",
+        *TINY,
+        "--set",
+        "max_steps=3",
+        "--set",
+        "workers=0",
+    ]
     assert main(args) == 0
     assert "privileged state" in capsys.readouterr().out
     summary = json.loads((out / "demo_summary.json").read_text())

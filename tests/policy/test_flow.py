@@ -85,7 +85,7 @@ def test_padded_dims_see_at_every_euler_step_what_training_showed_them(kind):
         head.sample_tau = lambda m, *_, i=i: torch.full((m,), i / steps)  # type: ignore[method-assign]
         actions = torch.randn(n, H, A) * mask[:, :1]  # padded dims normalise to 0
         head.loss(actions, mask, generator=torch.Generator().manual_seed(i))
-        (noisy, tau), = seen
+        ((noisy, tau),) = seen
         assert torch.all(tau == i / steps)
         trained = noisy[:, :, :7].std().item()
         assert abs(sampled[i] - trained) <= 0.02, (kind, i, sampled[i], trained)

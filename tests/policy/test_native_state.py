@@ -23,8 +23,9 @@ def test_native_state_is_the_recorded_observation(mw_uniact):
     np.testing.assert_allclose(
         ds.get_batch(idx)["observation.native_state"],
         raw.get_batch(idx)["observation.state"],
-        rtol=0, atol=1e-6,  # stored as float32
-    )  # fmt: skip
+        rtol=0,
+        atol=1e-6,  # stored as float32
+    )
     # Off by default: not read, not returned.
     plain = UniActDataset(mw_uniact, cameras=())
     assert plain.native_dim == 0 and "observation.native_state" not in plain.get_batch([0])

@@ -27,8 +27,9 @@ def _batch(b=3, size=32, cams=("main",)):
         "camera_mask": torch.ones(b, len(cams), dtype=torch.bool),
     }
     for c in cams:
-        batch["observation.images." + c] = torch.randint(0, 255, (b, 3, size, size), generator=g,
-                                                         dtype=torch.uint8)  # fmt: skip
+        batch["observation.images." + c] = torch.randint(
+            0, 255, (b, 3, size, size), generator=g, dtype=torch.uint8
+        )
     return batch
 
 
@@ -55,8 +56,12 @@ def test_random_shift_is_a_bounded_translation():
     assert y.shape == x.shape
     padded = torch.nn.functional.pad(x, (2, 2, 2, 2), mode="replicate")
     for i in range(2):  # each output is one 8×8 window of the padded image
-        hits = [(dy, dx) for dy in range(5) for dx in range(5)
-                if torch.equal(padded[i, :, dy : dy + 8, dx : dx + 8], y[i])]  # fmt: skip
+        hits = [
+            (dy, dx)
+            for dy in range(5)
+            for dx in range(5)
+            if torch.equal(padded[i, :, dy : dy + 8, dx : dx + 8], y[i])
+        ]
         assert hits
 
 
@@ -95,8 +100,13 @@ def test_3d_fusion_modes_with_a_stand_in_encoder(mode):
 def test_a_pluggable_3d_encoder_trains_with_the_policy(fusion):
     from abot.policy.model import AMLPolicy, PolicyConfig
 
-    cfg = PolicyConfig(size="tiny", cameras=("main",), vocabulary=("reach",),
-                       encoder3d="standin3d:build", fusion=fusion)  # fmt: skip
+    cfg = PolicyConfig(
+        size="tiny",
+        cameras=("main",),
+        vocabulary=("reach",),
+        encoder3d="standin3d:build",
+        fusion=fusion,
+    )
     policy = AMLPolicy(cfg)
     assert isinstance(policy.features, Fused3D)
     batch = _batch()
@@ -125,8 +135,12 @@ def test_vlm_adapter_on_a_tiny_qwen3_vl(tmp_path):
     last = VLMFeatures.from_pretrained(folder, cameras=("main",)).eval()
     tokens, mask = last(batch)
     # Independent path: the model's own forward from token ids.
-    enc = last.processor(text=last._prompts(batch)[0], images=last._prompts(batch)[1],
-                         return_tensors="pt", padding=True)  # fmt: skip
+    enc = last.processor(
+        text=last._prompts(batch)[0],
+        images=last._prompts(batch)[1],
+        return_tensors="pt",
+        padding=True,
+    )
     with torch.no_grad():
         ref = last.vlm(**enc, output_hidden_states=True).hidden_states
     m = enc["attention_mask"].bool()
@@ -180,8 +194,7 @@ def test_fast_head_learns_token_sequences_and_counts_failures():
     tok = FastTokenizer.fit(chunks, scale=10, vocab_size=300)
     seqs = tok.encode(chunks[:4])
     torch.manual_seed(0)
-    head = FastHead(cond_dim=8, vocab=tok.bpe_vocab_size, max_len=2 * max(map(len, seqs)),
-                    width=64)  # fmt: skip
+    head = FastHead(cond_dim=8, vocab=tok.bpe_vocab_size, max_len=2 * max(map(len, seqs)), width=64)
     cond = torch.eye(8)[:4, None, :].repeat(1, 2, 1)  # one distinct condition per sequence
     cmask = torch.ones(4, 2, dtype=torch.bool)
     targets = head.targets(seqs)
@@ -214,9 +227,21 @@ def test_schedule_and_overrides():
 
 
 def _cfg(data, out, **kw):
-    base = TrainConfig(data=str(data), out=str(out), size="tiny", batch_size=8, max_steps=6,
-                       warmup=2, k_draws=2, log_every=1, val_every=3, val_frames=16,
-                       ckpt_every=3, progress=False, ema=0.9)  # fmt: skip
+    base = TrainConfig(
+        data=str(data),
+        out=str(out),
+        size="tiny",
+        batch_size=8,
+        max_steps=6,
+        warmup=2,
+        k_draws=2,
+        log_every=1,
+        val_every=3,
+        val_frames=16,
+        ckpt_every=3,
+        progress=False,
+        ema=0.9,
+    )
     return replace(base, **kw)
 
 
@@ -288,8 +313,18 @@ def test_fast_validation_counts_the_chunks_that_do_not_decode(mw_uniact, tmp_pat
 
 def test_sft_starts_from_a_checkpoint(mw_uniact, tmp_path):
     first = train(_cfg(mw_uniact, tmp_path / "pre", max_steps=3, ema=0.0))
-    sft = _cfg(mw_uniact, tmp_path / "sft", max_steps=1, lr=0.0, min_lr=0.0, warmup=1,
-               init=str(first), dropout=0.1, action_noise=0.05, ema=0.0)  # fmt: skip
+    sft = _cfg(
+        mw_uniact,
+        tmp_path / "sft",
+        max_steps=1,
+        lr=0.0,
+        min_lr=0.0,
+        warmup=1,
+        init=str(first),
+        dropout=0.1,
+        action_noise=0.05,
+        ema=0.0,
+    )
     after = train(sft)
     a, b = _weights(first), _weights(after)
     assert all(torch.equal(a[k], b[k]) for k in a)  # lr 0: the weights are the checkpoint's
@@ -312,10 +347,20 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(
         # --standalone: a rendezvous on a free local port (a fixed one can be taken)
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-         str(script)],
-        check=True, env=env, cwd=ROOT, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            str(script),
+        ],
+        check=True,
+        env=env,
+        cwd=ROOT,
+        timeout=300,
+    )
     from safetensors.torch import load_file
 
     r0, r1 = load_file(str(out / "rank0.safetensors")), load_file(str(out / "rank1.safetensors"))
@@ -356,8 +401,16 @@ def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, 
     mae = validation_mae(ckpt)
     ds = UniActDataset(mw_uniact)
     assert set(mae["datasets"]) == {d["name"] for d in ds.meta["datasets"]}
-    summary = closed_loop(ckpt, "metaworld", ("reach-v3",), 1, tmp_path / "eval", workers=1,
-                          progress=False, time_limit=120)  # fmt: skip
+    summary = closed_loop(
+        ckpt,
+        "metaworld",
+        ("reach-v3",),
+        1,
+        tmp_path / "eval",
+        workers=1,
+        progress=False,
+        time_limit=120,
+    )
     r = json.loads((tmp_path / "eval" / "results.jsonl").read_text().splitlines()[0])
     assert summary["overall"]["episodes"] == 1 and r["steps"] > 0
     assert r["success"] or r["reason"].startswith("not solved")  # ran to the end, no fault

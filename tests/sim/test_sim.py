@@ -269,10 +269,26 @@ def test_unavailable_rendering_says_what_to_install(tmp_path):
 
     env = {**os.environ, "MUJOCO_GL": "bogus"}
     run = subprocess.run(
-        [sys.executable, "-m", "abot", "sim", "record", "--suite", "metaworld", "--tasks",
-         "reach-v3", "--episodes", "1", "--out", str(tmp_path / "x")],
-        capture_output=True, text=True, env=env, timeout=120,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "abot",
+            "sim",
+            "record",
+            "--suite",
+            "metaworld",
+            "--tasks",
+            "reach-v3",
+            "--episodes",
+            "1",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert run.returncode == 2, run.stderr[-2000:]
     assert "MUJOCO_GL='bogus' is not one of egl, osmesa, glfw" in run.stderr
     assert "apt-get install -y libosmesa6" in run.stderr
@@ -372,8 +388,17 @@ def test_recorded_states_are_the_observations_and_noise_perturbs_only_what_is_ex
     assert clean.solved
     np.testing.assert_array_equal(replay(clean.actions), clean.states)
 
-    record("metaworld", [task], 1, tmp_path / "n", cameras=[], seed=3, noise=0.3, workers=1,
-           progress=False)  # fmt: skip
+    record(
+        "metaworld",
+        [task],
+        1,
+        tmp_path / "n",
+        cameras=[],
+        seed=3,
+        noise=0.3,
+        workers=1,
+        progress=False,
+    )
     table = read_columns(tmp_path / "n", ["action", "observation.state"])
     actions, states = fixed_list(table, "action"), fixed_list(table, "observation.state")
     meta = json.loads((tmp_path / "n" / META_SIM).read_text())

@@ -80,14 +80,20 @@ class Block(nn.Module):
         self.norm1 = nn.LayerNorm(w, elementwise_affine=False, eps=1e-6)
         self.norm2 = nn.LayerNorm(w, elementwise_affine=False, eps=1e-6)
         self.attn = nn.MultiheadAttention(
-            w, cfg.heads, dropout=cfg.dropout, batch_first=True,
-            kdim=cfg.cond_dim if cross else w, vdim=cfg.cond_dim if cross else w,
-        )  # fmt: skip
+            w,
+            cfg.heads,
+            dropout=cfg.dropout,
+            batch_first=True,
+            kdim=cfg.cond_dim if cross else w,
+            vdim=cfg.cond_dim if cross else w,
+        )
         hidden = int(w * cfg.mlp_ratio)
         self.mlp = nn.Sequential(
-            nn.Linear(w, hidden), nn.GELU(approximate="tanh"), nn.Dropout(cfg.dropout),
+            nn.Linear(w, hidden),
+            nn.GELU(approximate="tanh"),
+            nn.Dropout(cfg.dropout),
             nn.Linear(hidden, w),
-        )  # fmt: skip
+        )
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(w, 6 * w))
         nn.init.zeros_(self.ada[1].weight)
         nn.init.zeros_(self.ada[1].bias)

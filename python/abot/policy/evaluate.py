@@ -62,11 +62,16 @@ def closed_loop(
     probe = TrainedPolicy(checkpoint, steps=steps, execute=execute, seed=seed)
     s = get_suite(suite)
     cfg = EvalConfig(
-        suite=suite, tasks=tuple(tasks or s.default_tasks), episodes=episodes, seed=seed,
+        suite=suite,
+        tasks=tuple(tasks or s.default_tasks),
+        episodes=episodes,
+        seed=seed,
         execute=1,  # the policy re-plans itself every `execute` steps
-        time_limit=time_limit, cameras=probe.sim_cameras, size=probe.cfg.image_size or 128,
+        time_limit=time_limit,
+        cameras=probe.sim_cameras,
+        size=probe.cfg.image_size or 128,
         videos=videos,
-    )  # fmt: skip
+    )
     factory = functools.partial(
         policy_factory, str(probe.path), steps=steps, execute=execute, seed=seed
     )

@@ -20,9 +20,14 @@ class FastHead(nn.Module):
     sequence, EOS excluded), width, depth, heads."""
 
     def __init__(
-        self, cond_dim: int, vocab: int, max_len: int, width: int = 128, depth: int = 2,
+        self,
+        cond_dim: int,
+        vocab: int,
+        max_len: int,
+        width: int = 128,
+        depth: int = 2,
         heads: int = 4,
-    ) -> None:  # fmt: skip
+    ) -> None:
         super().__init__()
         self.vocab, self.max_len = vocab, max_len
         self.bos, self.eos = vocab, vocab + 1
@@ -30,9 +35,14 @@ class FastHead(nn.Module):
         self.pos = nn.Parameter(torch.randn(max_len + 1, width) * 0.02)
         self.cond = nn.Linear(cond_dim, width)
         layer = nn.TransformerDecoderLayer(
-            width, heads, 4 * width, dropout=0.0, activation="gelu", batch_first=True,
+            width,
+            heads,
+            4 * width,
+            dropout=0.0,
+            activation="gelu",
+            batch_first=True,
             norm_first=True,
-        )  # fmt: skip
+        )
         self.decoder = nn.TransformerDecoder(layer, depth)
         self.norm = nn.LayerNorm(width)
         self.out = nn.Linear(width, vocab + 2)

@@ -71,8 +71,11 @@ class ImageEncoder(nn.Module):
         c = channels
         layers: list[nn.Module] = []
         for cin, cout in ((3, c), (c, 2 * c), (2 * c, 4 * c), (4 * c, 4 * c)):
-            layers += [nn.Conv2d(cin, cout, 3, stride=2 if cin != 4 * c else 1, padding=1),
-                       nn.GroupNorm(8, cout), nn.GELU()]  # fmt: skip
+            layers += [
+                nn.Conv2d(cin, cout, 3, stride=2 if cin != 4 * c else 1, padding=1),
+                nn.GroupNorm(8, cout),
+                nn.GELU(),
+            ]
         self.net = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(8), nn.Conv2d(4 * c, dim, 1))
         self.pos = nn.Parameter(torch.randn(64, dim) * 0.02)
 

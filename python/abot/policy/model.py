@@ -65,8 +65,10 @@ class PolicyConfig:
         if not 0.0 <= self.state_dropout <= 1.0:
             raise ValueError(f"state_dropout must be in [0, 1], got {self.state_dropout}")
         if self.state_dropout and self.state_token:
-            raise ValueError("state_dropout hides the state from the action expert only; "
-                             "with state_token the features would still show it")  # fmt: skip
+            raise ValueError(
+                "state_dropout hides the state from the action expert only; "
+                "with state_token the features would still show it"
+            )
         if self.horizon < 1 or self.steps < 1:
             raise ValueError(f"horizon and steps must be >= 1, got {self.horizon}, {self.steps}")
         if not (self.features == "embedded" or self.features.startswith("vlm:")):
@@ -92,16 +94,22 @@ def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
     base: FeatureProvider
     if cfg.features == "embedded":
         base = EmbeddedFeatures(
-            cfg.cameras, cfg.vocabulary, dim=dim, state_token=cfg.state_token,
-            native_state=cfg.native_state, shift=cfg.shift,
-        )  # fmt: skip
+            cfg.cameras,
+            cfg.vocabulary,
+            dim=dim,
+            state_token=cfg.state_token,
+            native_state=cfg.native_state,
+            shift=cfg.shift,
+        )
     else:
         from abot.policy.vlm import VLMFeatures
 
         base = VLMFeatures.from_pretrained(
-            cfg.features.removeprefix("vlm:"), cameras=cfg.cameras, layer=cfg.vlm_layer,
+            cfg.features.removeprefix("vlm:"),
+            cameras=cfg.cameras,
+            layer=cfg.vlm_layer,
             action_queries=cfg.action_queries,
-        )  # fmt: skip
+        )
     if not cfg.encoder3d:
         return base
     import importlib
@@ -172,9 +180,12 @@ class AMLPolicy(nn.Module):
         if self.flow is not None:
             state = self.expert_state(batch, cond.device, generator)
             out["flow"] = self.flow.loss(
-                batch[ACTION].to(cond.device).float(), batch[MASK].to(cond.device),
-                state, shared=(cond, cond_mask), generator=generator,
-            )  # fmt: skip
+                batch[ACTION].to(cond.device).float(),
+                batch[MASK].to(cond.device),
+                state,
+                shared=(cond, cond_mask),
+                generator=generator,
+            )
         if self.fast is not None:
             if fast_tokens is None:
                 raise ValueError("head 'fast' needs the batch's FAST tokens")

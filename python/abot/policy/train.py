@@ -105,16 +105,28 @@ class TrainConfig:
         native_dim: int = 0,
     ) -> PolicyConfig:
         return PolicyConfig(
-            image_size=image_size, native_state=native_dim,
-            size=self.size, horizon=self.horizon, prediction=self.prediction,
-            schedule=self.schedule, k_draws=self.k_draws, t_eps=self.t_eps, steps=self.steps,
+            image_size=image_size,
+            native_state=native_dim,
+            size=self.size,
+            horizon=self.horizon,
+            prediction=self.prediction,
+            schedule=self.schedule,
+            k_draws=self.k_draws,
+            t_eps=self.t_eps,
+            steps=self.steps,
             head=self.head,
-            features=self.features, cameras=cameras, vocabulary=vocabulary,
-            state_token=self.state_token, shift=self.shift, dropout=self.dropout,
+            features=self.features,
+            cameras=cameras,
+            vocabulary=vocabulary,
+            state_token=self.state_token,
+            shift=self.shift,
+            dropout=self.dropout,
             state_dropout=self.state_dropout,
-            vlm_layer=self.vlm_layer, action_queries=self.action_queries,
-            encoder3d=self.encoder3d, fusion=self.fusion,
-        )  # fmt: skip
+            vlm_layer=self.vlm_layer,
+            action_queries=self.action_queries,
+            encoder3d=self.encoder3d,
+            fusion=self.fusion,
+        )
 
 
 RECIPES: dict[str, TrainConfig] = {
@@ -122,7 +134,7 @@ RECIPES: dict[str, TrainConfig] = {
     "pretrain": TrainConfig(head="both", lr=3e-4, max_steps=20_000, ema=0.999),
     "sft": TrainConfig(
         lr=5e-5, min_lr=5e-6, warmup=50, dropout=0.1, action_noise=0.02, max_steps=5_000, ema=0.999
-    ),  # fmt: skip
+    ),
     # make demo: the small policy from two cameras, proprioception and the instruction; two
     # noise draws per sample (not 4) to fit about 20 minutes on 2 CPU cores; half the samples
     # without proprioception, so that the policy looks for its goal (docs/results.md).
@@ -140,7 +152,7 @@ RECIPES: dict[str, TrainConfig] = {
         val_every=1000,
         ckpt_every=500,
         workers=1,
-    ),  # fmt: skip
+    ),
 }
 
 
@@ -217,10 +229,13 @@ class Data:
         if not cfg.data:
             raise ValueError("TrainConfig.data: give the UniACT dataset folder (--data)")
         self.ds = UniActDataset(
-            cfg.data, horizon=cfg.horizon, mode=cfg.norm,  # type: ignore[arg-type]
+            cfg.data,
+            horizon=cfg.horizon,
+            mode=cfg.norm,  # type: ignore[arg-type]
             cameras=None if cfg.cameras is None else list(cfg.cameras),
-            native_state=cfg.native_state, image_size=cfg.image_size or None,
-        )  # fmt: skip
+            native_state=cfg.native_state,
+            image_size=cfg.image_size or None,
+        )
         index = FrameIndex.from_dataset(self.ds)
         rule = _split_rule(cfg.val_split)
         self.val_episodes = validation_episodes(
@@ -290,10 +305,17 @@ def latest_checkpoint(out: str | Path) -> Path | None:
 
 
 def _save(
-    out: Path, step: int, model: AMLPolicy, ema: dict[str, torch.Tensor] | None,
-    opt: torch.optim.Optimizer, data: Data, loader: Any, gen: torch.Generator,
-    cfg: TrainConfig, keep: int,
-) -> Path:  # fmt: skip
+    out: Path,
+    step: int,
+    model: AMLPolicy,
+    ema: dict[str, torch.Tensor] | None,
+    opt: torch.optim.Optimizer,
+    data: Data,
+    loader: Any,
+    gen: torch.Generator,
+    cfg: TrainConfig,
+    keep: int,
+) -> Path:
     from safetensors.torch import save_file
 
     final = out / CHECKPOINTS / f"step_{step:07d}"
@@ -305,18 +327,25 @@ def _save(
     if ema is not None:
         save_file({k: v.cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
     torch.save(
-        {"optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
-         "generator": gen.get_state()},
+        {
+            "optimizer": opt.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "generator": gen.get_state(),
+        },
         tmp / "optimizer.pt",
-    )  # fmt: skip
+    )
     for name in ("abot_sources.json", "abot_stats.json"):
         shutil.copy(Path(cfg.data) / "meta" / name, tmp / name)
     if (out / "fast_tokenizer").is_dir():
         shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
     state = {
-        "step": step, "train": asdict(cfg), "policy": model.cfg.to_dict(),
-        "sampler": loader.state_dict(), "mode": data.ds.mode, "level": data.ds.level,
-    }  # fmt: skip
+        "step": step,
+        "train": asdict(cfg),
+        "policy": model.cfg.to_dict(),
+        "sampler": loader.state_dict(),
+        "mode": data.ds.mode,
+        "level": data.ds.level,
+    }
     (tmp / "state.json").write_text(json.dumps(state, indent=1))
     os.replace(tmp, final)
     done = sorted((out / CHECKPOINTS).glob("step_???????"))
@@ -362,8 +391,11 @@ def validate_fast(model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any
     model.train(was)
     e = np.concatenate(errs) if errs else np.zeros(0)
     n = len(data.val_frames)
-    return {"chunks": n, "decode_failures": failures,
-            "mae": float(e.mean()) if len(e) else float("nan")}  # fmt: skip
+    return {
+        "chunks": n,
+        "decode_failures": failures,
+        "mae": float(e.mean()) if len(e) else float("nan"),
+    }
 
 
 @torch.no_grad()
@@ -483,12 +515,17 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             pair[1].append(v)
     ddp = (
         nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-        if world > 1 else model
-    )  # fmt: skip
+        if world > 1
+        else model
+    )
     loader = make_loader(
-        data.ds, cfg.batch_size, data.sampler, num_workers=cfg.workers,
-        persistent_workers=cfg.workers > 0, drop_last=True,
-    )  # fmt: skip
+        data.ds,
+        cfg.batch_size,
+        data.sampler,
+        num_workers=cfg.workers,
+        persistent_workers=cfg.workers > 0,
+        drop_last=True,
+    )
     autocast = device.type == "cuda"
     metrics = (out / METRICS).open("a") if rank == 0 else None
     bar = None
@@ -535,9 +572,14 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                 bar.update(1)
             if metrics is not None and (step % cfg.log_every == 0 or step == cfg.max_steps):
                 rate = seen / (time.perf_counter() - t0)
-                row = {"step": step, "lr": lr_at(cfg, step - 1), "grad_norm": float(gnorm),
-                       "clipped_share": float(clipped) / since, "samples_per_s": rate,
-                       **{k: float(v.detach()) for k, v in losses.items()}}  # fmt: skip
+                row = {
+                    "step": step,
+                    "lr": lr_at(cfg, step - 1),
+                    "grad_norm": float(gnorm),
+                    "clipped_share": float(clipped) / since,
+                    "samples_per_s": rate,
+                    **{k: float(v.detach()) for k, v in losses.items()},
+                }
                 clipped = since = 0
                 if tokenizer is not None:
                     row["fast_targets_cut"] = cut

@@ -110,10 +110,13 @@ class VLMFeatures(FeatureProvider):
         grid = grid.to(device) if grid is not None else None
         position_ids, _ = self.vlm.get_rope_index(ids, grid, None, attn)
         out = self.vlm(
-            inputs_embeds=embeds, attention_mask=attn, position_ids=position_ids,
+            inputs_embeds=embeds,
+            attention_mask=attn,
+            position_ids=position_ids,
             pixel_values=enc["pixel_values"].to(device) if "pixel_values" in enc else None,
-            image_grid_thw=grid, output_hidden_states=True,
-        )  # fmt: skip
+            image_grid_thw=grid,
+            output_hidden_states=True,
+        )
         hs = out.hidden_states  # embeddings, then one per layer
         if self.layer == "last":
             tokens = hs[-1]

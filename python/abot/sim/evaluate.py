@@ -272,10 +272,13 @@ def summarise(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
                 key = r["reason"].split("\n")[0][:80]
                 reasons[key] = reasons.get(key, 0) + 1
         return {
-            "episodes": len(rs), "successes": k, "rate": k / max(len(rs), 1), "ci95": [lo, hi],
+            "episodes": len(rs),
+            "successes": k,
+            "rate": k / max(len(rs), 1),
+            "ci95": [lo, hi],
             "mean_steps_to_success": float(np.mean(steps)) if steps else None,
             "failures": reasons,
-        }  # fmt: skip
+        }
 
     tasks = sorted({r["task"] for r in results})
     return {

@@ -22,9 +22,17 @@ FPS = 80
 MAX_STEPS = 500
 # MetaWorld's MT10 training set, and held-out tasks from ML10's test set not in it.
 TRAIN_TASKS = (
-    "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
-    "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
-)  # fmt: skip
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
 HELDOUT_TASKS = (
     "door-close-v3",
     "shelf-place-v3",

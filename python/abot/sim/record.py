@@ -150,8 +150,10 @@ def record(
     if not (np.isfinite(noise) and noise >= 0):
         raise ValueError(f"noise must be a finite std >= 0, got {noise}")
     if noise and not suite.noise_dims:
-        raise ValueError(f"noise: the {suite.name} experts do not relabel perturbed states; "
-                         "record it with noise 0")  # fmt: skip
+        raise ValueError(
+            f"noise: the {suite.name} experts do not relabel perturbed states; "
+            "record it with noise 0"
+        )
     out = Path(out)
     if out.exists():
         raise ValueError(f"{out} already exists; choose another --out or remove it")
