@@ -15,7 +15,7 @@ export HF_HUB_OFFLINE := 1
 # Headless MuJoCo rendering (libegl ships with the system; osmesa would need libosmesa6).
 export MUJOCO_GL ?= egl
 
-.PHONY: help demo test test-rust test-python wheel bench lint fuzz clean
+.PHONY: help demo test test-quick test-rust test-python wheel bench lint fuzz clean
 
 help: ## list the targets
 	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-12s %s\n", $$1, $$2}'
@@ -35,7 +35,10 @@ $(BUILD): $(DEPS) $(RUST_SRC)
 demo: $(BUILD) ## the main job: record MT10, convert, train the small AML policy, evaluate it (runs/demo/)
 	$(PY) -m abot demo
 
-test: test-rust test-python ## cargo tests of the workspace, then pytest
+test: lint test-rust test-python wheel ## lint, cargo tests of the workspace, pytest, the wheel
+
+test-quick: $(BUILD) ## pytest without the slow end-to-end tests
+	$(PY) -m pytest -q -m "not slow"
 
 test-rust: $(DEPS)
 	cargo test --workspace --release --exclude abot-py
@@ -61,10 +64,12 @@ bench: $(BUILD) ## peer benchmarks (Python) and criterion benches (Rust)
 	$(PY) benches/bench_codec.py
 	cargo bench -p abot-kinematics
 
-lint: $(BUILD) ## rustfmt, clippy, ruff, mypy stubtest
+lint: $(BUILD) ## rustfmt, clippy, ruff check and format, mypy, stubtest of the stubs
 	cargo fmt --all --check
 	cargo clippy --workspace --all-targets -- -D warnings
-	ruff check python tests benches
+	ruff check python tests benches scripts
+	ruff format --check python tests benches scripts
+	$(PY) -m mypy
 	$(PY) -m mypy.stubtest abot_core
 
 FUZZ_SECONDS ?= 60

@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import fields
 from pathlib import Path
+from typing import TYPE_CHECKING, TypedDict
+
+if TYPE_CHECKING:
+    from typing import Unpack
+
+    from abot.data.cleaning import CleaningConfig
+    from abot.sim.evaluate import Policy
 
 
-def _cleaning(pairs: list[str]) -> object:
+def _cleaning(pairs: list[str]) -> CleaningConfig:
     from abot.data.cleaning import CleaningConfig
 
     kinds = {f.name: f.type for f in fields(CleaningConfig)}
@@ -50,7 +57,7 @@ def _convert(args: argparse.Namespace) -> int:
         sources,
         args.out,
         cleaning=_cleaning(args.clean),
-        workers=args.workers,  # type: ignore[arg-type]
+        workers=args.workers,
         reencode=Reencode(args.reencode, args.codec) if args.reencode else None,
         copy_videos=args.copy_videos,
         episodes_per_task=args.episodes_per_task,
@@ -95,13 +102,13 @@ def _sim_record(args: argparse.Namespace) -> int:
     return 0
 
 
-def _policy_factory(spec: str, suite: str, through_unified: bool) -> object:
+def _policy_factory(spec: str, suite: str, through_unified: bool) -> Callable[[], Policy]:
     import functools
 
     from abot.sim import evaluate as ev
 
     if spec == "expert":
-        base: object = ev.Expert
+        base: Callable[[], Policy] = ev.Expert
     elif spec.startswith("replay:"):
         base = functools.partial(ev.Replay.from_dataset, spec.removeprefix("replay:"))
     else:
@@ -138,7 +145,7 @@ def _sim_eval(args: argparse.Namespace) -> int:
         purpose=RECORD if args.policy.startswith("replay:") else EVAL,
     )
     factory = _policy_factory(args.policy, args.suite, args.through_unified)
-    evaluate(cfg, factory, args.out, workers=args.workers)  # type: ignore[arg-type]
+    evaluate(cfg, factory, args.out, workers=args.workers)
     return 0
 
 
@@ -167,7 +174,15 @@ def _flat(v: object) -> str:
     return ",".join(map(str, v)) if isinstance(v, list) else str(v)
 
 
-def _closed_loop(args: argparse.Namespace, checkpoint: str, **extra: object) -> None:
+class _ClosedLoopExtra(TypedDict, total=False):
+    """The keywords of :func:`abot.policy.evaluate.closed_loop` that a caller may add."""
+
+    time_limit: float
+
+
+def _closed_loop(
+    args: argparse.Namespace, checkpoint: str, **extra: Unpack[_ClosedLoopExtra]
+) -> None:
     """A trained checkpoint in the simulation harness (`abot eval` and `abot sim eval`)."""
     from abot.policy.evaluate import closed_loop
 

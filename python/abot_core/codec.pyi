@@ -6,12 +6,22 @@ single-arm data fills the right half. Arrays follow the conventions of
 """
 
 from os import PathLike
-from typing import Any, Literal, final
+from typing import Any, Final, Literal, final
 
 import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "ARM_DIM",
+    "GRIPPER",
+    "GRIPPER_DIMS",
+    "LEFT",
+    "POS",
+    "POS_DIMS",
+    "RIGHT",
+    "ROT",
+    "ROT_DIMS",
+    "UNIFIED_DIM",
     "ActionSpec",
     "NormStats",
     "from_unified",
@@ -22,6 +32,27 @@ __all__ = [
     "unnormalize",
     "unpad_from_dual",
 ]
+
+UNIFIED_DIM: Final[int]
+"""Values of a unified action or state (14)."""
+ARM_DIM: Final[int]
+"""Values per arm (7)."""
+LEFT: Final[int]
+"""Offset of the left arm's values (0)."""
+RIGHT: Final[int]
+"""Offset of the right arm's values (7), where single-arm data goes."""
+POS: Final[int]
+"""Offset of the position (3 values) within an arm (0)."""
+ROT: Final[int]
+"""Offset of the rotation vector (3 values) within an arm (3)."""
+GRIPPER: Final[int]
+"""Offset of the gripper within an arm (6)."""
+POS_DIMS: Final[tuple[int, ...]]
+"""The unified indices of both arms' positions."""
+ROT_DIMS: Final[tuple[int, ...]]
+"""The unified indices of both arms' rotation vectors."""
+GRIPPER_DIMS: Final[tuple[int, int]]
+"""The unified indices of both grippers."""
 
 _Array = npt.NDArray[np.floating[Any]]
 _Mask = npt.NDArray[np.bool_]

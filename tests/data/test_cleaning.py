@@ -133,6 +133,7 @@ def test_abnormal_lengths_are_judged_within_each_task():
         cl.length_outliers(np.array(lengths), CFG, tasks[:2])
 
 
+@pytest.mark.slow
 def test_a_long_task_keeps_its_episodes_end_to_end(tmp_path):
     tasks = ("put the bowl on the plate", "open the top drawer", "stack the red block on the cup")
     # Task 2 (episodes 2, 5, 8, 11, 14) takes four times as long; episode 11 is its outlier.

@@ -61,6 +61,7 @@ def fake_slurm(tmp_path, monkeypatch):
     return log
 
 
+@pytest.mark.slow
 def test_a_slurm_conversion_equals_a_local_one(tmp_path, fake_slurm, libero_root, capsys):
     from abot.data.engine import Slurm
 

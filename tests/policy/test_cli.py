@@ -8,6 +8,8 @@ import pytest
 from abot.cli import main
 from abot.demo import parse_cameras
 
+pytestmark = pytest.mark.slow  # the simulator or whole commands, end to end
+
 TINY = [
     "--set",
     "size=tiny",

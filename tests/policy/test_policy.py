@@ -330,6 +330,7 @@ def test_sft_starts_from_a_checkpoint(mw_uniact, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)  # lr 0: the weights are the checkpoint's
 
 
+@pytest.mark.slow
 def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     out = tmp_path / "run"
     script = tmp_path / "ddp.py"
@@ -370,6 +371,7 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     assert json.loads((latest_checkpoint(out) / "state.json").read_text())["step"] == 3
 
 
+@pytest.mark.slow
 def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, tmp_path):
     from abot.data.loader import UniActDataset
     from abot.policy.evaluate import closed_loop, validation_mae

@@ -15,6 +15,8 @@ from abot.sim import evaluate as ev
 from abot.sim.record import META_SIM, record
 from abot.sim.suites import EVAL, RECORD, episode_seed, get_suite
 
+pytestmark = pytest.mark.slow  # the simulator or whole commands, end to end
+
 MW_TASKS = ("reach-v3", "drawer-open-v3", "push-v3")
 
 

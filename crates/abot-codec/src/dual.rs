@@ -1,6 +1,7 @@
 //! Dual-arm padding: a single arm's 7 values into the 14-value `[left | right]` layout.
 
 use crate::error::{CodecError, Result};
+use crate::layout::{ARM_DIM, LEFT, RIGHT, UNIFIED_DIM};
 
 /// Which half of the unified vector an arm fills.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -29,43 +30,46 @@ impl Arm {
     #[must_use]
     pub fn offset(self) -> usize {
         match self {
-            Self::Left => 0,
-            Self::Right => 7,
+            Self::Left => LEFT,
+            Self::Right => RIGHT,
         }
     }
 }
 
 /// `x` (n·7 values) into n·14 values with zeros in the other arm's half, and the (14,) mask.
-pub fn pad_to_dual(x: &[f64], arm: Arm) -> Result<(Vec<f64>, [bool; 14])> {
-    if !x.len().is_multiple_of(7) {
+pub fn pad_to_dual(x: &[f64], arm: Arm) -> Result<(Vec<f64>, [bool; UNIFIED_DIM])> {
+    if !x.len().is_multiple_of(ARM_DIM) {
         return Err(CodecError::Shape {
             arg: "x",
-            message: format!("{} values do not split into rows of 7", x.len()),
+            message: format!("{} values do not split into rows of {ARM_DIM}", x.len()),
         });
     }
-    finite(x, 7)?;
+    finite(x, ARM_DIM)?;
     let o = arm.offset();
     let mut out = vec![0.0; x.len() * 2];
-    for (row, src) in out.chunks_exact_mut(14).zip(x.chunks_exact(7)) {
-        row[o..o + 7].copy_from_slice(src);
+    for (row, src) in out
+        .chunks_exact_mut(UNIFIED_DIM)
+        .zip(x.chunks_exact(ARM_DIM))
+    {
+        row[o..o + ARM_DIM].copy_from_slice(src);
     }
-    let mut mask = [false; 14];
-    mask[o..o + 7].fill(true);
+    let mut mask = [false; UNIFIED_DIM];
+    mask[o..o + ARM_DIM].fill(true);
     Ok((out, mask))
 }
 
 /// The inverse of [`pad_to_dual`]: one arm's half of n·14 values.
 pub fn unpad_from_dual(x: &[f64], arm: Arm) -> Result<Vec<f64>> {
-    if !x.len().is_multiple_of(14) {
+    if !x.len().is_multiple_of(UNIFIED_DIM) {
         return Err(CodecError::Shape {
             arg: "x",
-            message: format!("{} values do not split into rows of 14", x.len()),
+            message: format!("{} values do not split into rows of {UNIFIED_DIM}", x.len()),
         });
     }
-    finite(x, 14)?;
+    finite(x, UNIFIED_DIM)?;
     let o = arm.offset();
-    Ok(x.chunks_exact(14)
-        .flat_map(|row| row[o..o + 7].iter().copied())
+    Ok(x.chunks_exact(UNIFIED_DIM)
+        .flat_map(|row| row[o..o + ARM_DIM].iter().copied())
         .collect())
 }
 

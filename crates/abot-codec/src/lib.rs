@@ -6,6 +6,7 @@ mod dct;
 pub mod dual;
 pub mod error;
 pub mod fast;
+pub mod layout;
 pub mod normalize;
 pub mod spec;
 pub mod stats;

@@ -390,6 +390,22 @@ pub fn quantile_key(level: f64) -> String {
     }
 }
 
+/// The first value that is not finite in a dimension that counted data, as an error message.
+fn first_non_finite<'a>(
+    count: &[u64],
+    lists: impl Iterator<Item = (String, &'a Vec<f64>)>,
+) -> Option<String> {
+    for (key, values) in lists {
+        if let Some(j) = (0..count.len()).find(|&j| count[j] > 0 && !values[j].is_finite()) {
+            return Some(format!(
+                "{key}[{j}] is not a finite number but count[{j}] is {}",
+                count[j]
+            ));
+        }
+    }
+    None
+}
+
 /// The levels of the quantile keys in a stats object (`q50` → 0.5, `q99.9` → 0.999), ascending.
 fn saved_levels(obj: &serde_json::Map<String, serde_json::Value>) -> Vec<f64> {
     let mut levels: Vec<f64> = obj
@@ -695,14 +711,12 @@ impl NormStats {
         if d == 0 {
             return Err(bad("no dimensions".into()));
         }
-        let saved;
-        let quantiles = match quantiles {
-            Some(q) => q,
-            None => {
-                saved = saved_levels(obj);
-                &saved
-            }
+        let saved = if quantiles.is_none() {
+            saved_levels(obj)
+        } else {
+            Vec::new()
         };
+        let quantiles = quantiles.unwrap_or(&saved);
         let quantile_lists = quantiles
             .iter()
             .map(|&l| floats(&quantile_key(l)))
@@ -731,14 +745,7 @@ impl NormStats {
             .into_iter()
             .map(|(k, v)| (k.to_owned(), v))
             .chain(named.into_iter().zip(quantile_lists.iter()));
-        for (key, values) in all {
-            if let Some(j) = (0..d).find(|&j| count[j] > 0 && !values[j].is_finite()) {
-                return Err(bad(format!(
-                    "{key}[{j}] is not a finite number but count[{j}] is {}",
-                    count[j]
-                )));
-            }
-        }
+        first_non_finite(&count, all).map_or(Ok(()), |m| Err(bad(m)))?;
         let dims = (0..d)
             .map(|j| Dim {
                 count: count[j],

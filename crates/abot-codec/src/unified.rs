@@ -7,6 +7,7 @@
 //! dims that carry data. One unified action per native action (T' = T).
 
 use crate::error::{CodecError, Result};
+use crate::layout::{ARM_DIM, GRIPPER, POS, ROT, UNIFIED_DIM};
 use crate::spec::{Resolved, ResolvedAction, ResolvedArm, ResolvedState, Slice};
 use abot_kinematics::parallel::map_chunked;
 use abot_kinematics::rotation::{
@@ -107,18 +108,18 @@ fn gripper_to_unit(raw: f64, open: f64, closed: f64) -> f64 {
 /// `t·14` values for `t` state rows. Dims without data are 0.
 pub fn unified_state(states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
     let n = check_rows("states", states, spec.spec.state_dim)?;
-    let mut out = vec![0.0; n * 14];
+    let mut out = vec![0.0; n * UNIFIED_DIM];
     for (t, row) in states.chunks_exact(spec.spec.state_dim).enumerate() {
         for arm in &spec.arms {
             let (p, q, _) = state_pose::<false>(arm, row, t)?;
-            let o = &mut out[t * 14 + arm.side.offset()..][..7];
-            o[..3].copy_from_slice(&p);
-            o[3..6].copy_from_slice(&quat_to_rotvec_unit(q));
+            let o = &mut out[t * UNIFIED_DIM + arm.side.offset()..][..ARM_DIM];
+            o[POS..POS + 3].copy_from_slice(&p);
+            o[ROT..ROT + 3].copy_from_slice(&quat_to_rotvec_unit(q));
             if let Some(g) = arm.gripper.as_ref().and_then(|g| {
                 let (open, closed) = g.state_range();
                 g.state.map(|s| gripper_to_unit(row[s], open, closed))
             }) {
-                o[6] = g;
+                o[GRIPPER] = g;
             }
         }
     }
@@ -127,12 +128,12 @@ pub fn unified_state(states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
 
 /// The (14,) mask of the dims that carry data.
 #[must_use]
-pub fn mask(spec: &Resolved) -> [bool; 14] {
-    let mut m = [false; 14];
+pub fn mask(spec: &Resolved) -> [bool; UNIFIED_DIM] {
+    let mut m = [false; UNIFIED_DIM];
     for arm in &spec.arms {
         let o = arm.side.offset();
-        m[o..o + 6].fill(true);
-        m[o + 6] = arm.gripper.is_some();
+        m[o + POS..o + ROT + 3].fill(true);
+        m[o + GRIPPER] = arm.gripper.is_some();
     }
     m
 }
@@ -161,7 +162,7 @@ pub fn to_unified(
     actions: &[f64],
     states: &[f64],
     spec: &Resolved,
-) -> Result<(Vec<f64>, [bool; 14])> {
+) -> Result<(Vec<f64>, [bool; UNIFIED_DIM])> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
     let n = paired_rows(("actions", actions, ad), states, sd)?;
     // Blocks go to the pool 32 at a time (1,024 rows), so it starts at 64 blocks (2,017 rows
@@ -169,7 +170,7 @@ pub fn to_unified(
     // (2026-12-17): the hand-off costs about what a row pass of ≈ 31 ns saves. The last block
     // is padded and cut off after.
     let blocks = n.div_ceil(BLOCK);
-    let mut out = map_chunked(blocks, 14 * BLOCK, 32, |b, part| {
+    let mut out = map_chunked(blocks, UNIFIED_DIM * BLOCK, 32, |b, part| {
         let first = b * BLOCK;
         let rows = BLOCK.min(n - first);
         let row = |t: usize| {
@@ -227,12 +228,12 @@ pub fn to_unified(
                 _ => Step::Relative,
             };
             let gripper = arm.gripper.as_ref().map(|g| (g.open, g.closed));
-            steps(&c, &mut part[..rows * 14], o, step, gripper);
+            steps(&c, &mut part[..rows * UNIFIED_DIM], o, step, gripper);
         }
         Ok(())
     })
     .map_err(|(_, e): (usize, CodecError)| e)?;
-    out.truncate(n * 14);
+    out.truncate(n * UNIFIED_DIM);
     Ok((out, mask(spec)))
 }
 
@@ -289,7 +290,7 @@ fn column_pass<const STEP: u8>(
     o: usize,
     gripper: Option<(f64, f64)>,
 ) {
-    let mut res = [[0.0; BLOCK]; 7];
+    let mut res = [[0.0; BLOCK]; ARM_DIM];
     for k in 0..BLOCK {
         // As `quat_normalize` does it, so that raw quaternions come out with its bits.
         let unit = |x: &[[f64; BLOCK]; 4], n2: f64| {
@@ -308,16 +309,16 @@ fn column_pass<const STEP: u8>(
         };
         let dr = quat_to_rotvec_unit(dq);
         for i in 0..3 {
-            (res[i][k], res[i + 3][k]) = (dp[i], dr[i]);
+            (res[POS + i][k], res[ROT + i][k]) = (dp[i], dr[i]);
         }
     }
     if let Some((open, closed)) = gripper {
-        for (unit, &raw) in res[6].iter_mut().zip(&c.g) {
+        for (unit, &raw) in res[GRIPPER].iter_mut().zip(&c.g) {
             *unit = gripper_to_unit(raw, open, closed);
         }
     }
-    let width = if gripper.is_some() { 7 } else { 6 };
-    for (k, row) in out.chunks_exact_mut(14).enumerate() {
+    let width = if gripper.is_some() { ARM_DIM } else { GRIPPER };
+    for (k, row) in out.chunks_exact_mut(UNIFIED_DIM).enumerate() {
         for (i, v) in row[o..o + width].iter_mut().enumerate() {
             *v = res[i][k];
         }
@@ -408,14 +409,14 @@ fn quat_in(repr: Repr, x: &[f64]) -> std::result::Result<Normed, abot_kinematics
 /// (for an arm with more than 6 joints, the solution nearest that seed).
 pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<Vec<f64>> {
     let (ad, sd) = (spec.spec.action_dim, spec.spec.state_dim);
-    let n = paired_rows(("unified", unified, 14), states, sd)?;
+    let n = paired_rows(("unified", unified, UNIFIED_DIM), states, sd)?;
     let mut out = vec![0.0; n * ad];
     for t in 0..n {
         let s = &states[t * sd..(t + 1) * sd];
         let a = &mut out[t * ad..(t + 1) * ad];
         for arm in &spec.arms {
-            let u = &unified[t * 14 + arm.side.offset()..][..7];
-            let (dp, dr) = (vec3(&u[..3]), vec3(&u[3..6]));
+            let u = &unified[t * UNIFIED_DIM + arm.side.offset()..][..ARM_DIM];
+            let (dp, dr) = (vec3(&u[POS..POS + 3]), vec3(&u[ROT..ROT + 3]));
             let (p, q, _) = state_pose::<false>(arm, s, t)?;
             match &arm.action {
                 ResolvedAction::Absolute { position, rotation } => {
@@ -464,7 +465,7 @@ pub fn from_unified(unified: &[f64], states: &[f64], spec: &Resolved) -> Result<
                 }
             }
             if let Some(g) = &arm.gripper {
-                a[g.action] = g.open + u[6] * (g.closed - g.open);
+                a[g.action] = g.open + u[GRIPPER] * (g.closed - g.open);
             }
         }
     }

@@ -5,6 +5,7 @@
 
 use crate::array::{fmt_shape, join, output, Input};
 use crate::error::{codec_to_py, AbotError};
+use abot_codec::layout::{ARM_DIM, GRIPPER, LEFT, POS, RIGHT, ROT, UNIFIED_DIM};
 use abot_codec::{
     normalize as core_normalize, unnormalize as core_unnormalize, Arm, NormMode,
     NormStats as CoreStats,
@@ -254,10 +255,13 @@ fn pad_to_dual<'py>(
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let a = self::arm(arm)?;
     let x = Input::extract("x", x)?;
-    let lead = x.lead(&[7], "one arm's [dx, dy, dz, rx, ry, rz, g]")?;
+    let lead = x.lead(&[ARM_DIM], "one arm's [dx, dy, dz, rx, ry, rz, g]")?;
     let (out, mask) = abot_codec::pad_to_dual(&x.values()?, a).map_err(codec_to_py)?;
     let mask = numpy::PyArray1::from_slice(py, &mask).into_any();
-    Ok((output(py, out, &join(&lead, &[14]), x.is_f32())?, mask))
+    Ok((
+        output(py, out, &join(&lead, &[UNIFIED_DIM]), x.is_f32())?,
+        mask,
+    ))
 }
 
 /// The inverse of pad_to_dual: the given arm's half (..., 7) of x (..., 14).
@@ -270,12 +274,24 @@ fn unpad_from_dual<'py>(
 ) -> PyResult<Bound<'py, PyAny>> {
     let a = self::arm(arm)?;
     let x = Input::extract("x", x)?;
-    let lead = x.lead(&[14], "the unified [left | right] layout")?;
+    let lead = x.lead(&[UNIFIED_DIM], "the unified [left | right] layout")?;
     let out = abot_codec::unpad_from_dual(&x.values()?, a).map_err(codec_to_py)?;
-    output(py, out, &join(&lead, &[7]), x.is_f32())
+    output(py, out, &join(&lead, &[ARM_DIM]), x.is_f32())
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // The unified layout's offsets, so that Python names them instead of repeating numbers.
+    for (name, value) in [
+        ("UNIFIED_DIM", UNIFIED_DIM),
+        ("ARM_DIM", ARM_DIM),
+        ("LEFT", LEFT),
+        ("RIGHT", RIGHT),
+        ("POS", POS),
+        ("ROT", ROT),
+        ("GRIPPER", GRIPPER),
+    ] {
+        m.add(name, value)?;
+    }
     m.add_class::<NormStats>()?;
     m.add_function(wrap_pyfunction!(normalize, m)?)?;
     m.add_function(wrap_pyfunction!(unnormalize, m)?)?;
@@ -411,7 +427,7 @@ fn to_unified<'py>(
         .detach(|| abot_codec::to_unified(&av, &sv, &spec.inner))
         .map_err(codec_to_py)?;
     Ok((
-        output(py, out, &[n, 14], false)?,
+        output(py, out, &[n, UNIFIED_DIM], false)?,
         numpy::PyArray1::from_slice(py, &mask).into_any(),
     ))
 }
@@ -429,7 +445,7 @@ fn unified_state<'py>(
     let out = py
         .detach(|| abot_codec::unified_state(&sv, &spec.inner))
         .map_err(codec_to_py)?;
-    output(py, out, &[n, 14], false)
+    output(py, out, &[n, UNIFIED_DIM], false)
 }
 
 /// Unified actions (T, 14) back to native actions (T, action_dim), given the states (T,
@@ -445,7 +461,7 @@ fn from_unified<'py>(
         Input::extract("unified", unified)?,
         Input::extract("states", states)?,
     );
-    let n = rows(&u, 14, "unified actions")?;
+    let n = rows(&u, UNIFIED_DIM, "unified actions")?;
     rows(&s, spec.inner.spec.state_dim, "native states")?;
     let (uv, sv) = (u.values()?, s.values()?);
     let out = py

@@ -320,7 +320,7 @@ def jump(
     for arm, o in (("left", 0), ("right", 7)):
         if not mask[o : o + 3].any():
             continue
-        moved = np.zeros((0, 6))
+        moved: np.ndarray = np.zeros((0, 6))
         if len(state) > 1:
             moved = delta_eef(state[:, o : o + 3], state[:, o + 3 : o + 6], repr="rotvec")
         checks = [

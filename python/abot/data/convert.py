@@ -252,7 +252,7 @@ class _Checker:
         ok, value = self._out.get()
         if not ok:
             raise value
-        return value  # type: ignore[no-any-return]
+        return value
 
     def close(self) -> None:
         if self._process.is_alive():

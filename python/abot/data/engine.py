@@ -122,7 +122,7 @@ def run_local(work: Path, tasks: int, workers: int) -> None:
         logger.enable("datatrove")
 
 
-class _Local(LocalPipelineExecutor):  # type: ignore[misc]
+class _Local(LocalPipelineExecutor):
     """datatrove's local executor, its per-task log kept off the console: datatrove prints a
     task's INFO lines only for local rank 0, and local ranks mean nothing else to it."""
 

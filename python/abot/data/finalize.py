@@ -62,7 +62,8 @@ def finalize(
         shutil.rmtree(out)
     (out / "meta").mkdir(parents=True)
     report, stats = Report(), GroupStats()
-    datasets, frames = [], 0
+    datasets: list[dict[str, Any]] = []
+    frames = 0
     # The mix's subtask table: every kept subtask instruction, in source and episode order.
     subtasks: dict[str, int] = {}
     for p in plan.sources:

@@ -341,7 +341,7 @@ class UniActDataset(Dataset):
         mask = valid[..., None] & self.mask[idx, None]
         return actions, mask  # (B, H, 14), (B, H, 14)
 
-    def get_batch(self, indices: Sequence[int]) -> dict[str, Any]:
+    def get_batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, Any]:
         """The items at ``indices`` collated (leading dim B), as numpy arrays and lists."""
         idx = _check_indices(indices, len(self))
         actions, mask = self._chunks(idx)
@@ -378,7 +378,7 @@ def _window(idx: np.ndarray, horizon: int, stop: np.ndarray) -> tuple[np.ndarray
     return np.minimum(steps, stop[idx, None] - 1), valid
 
 
-def _check_indices(indices: Sequence[int], n: int) -> np.ndarray:
+def _check_indices(indices: Sequence[int] | np.ndarray, n: int) -> np.ndarray:
     idx = np.asarray(indices, dtype=np.int64)
     if len(idx) and (idx.min() < 0 or idx.max() >= n):
         bad = int(idx[(idx < 0) | (idx >= n)][0])
@@ -427,7 +427,7 @@ class RawDataset(Dataset):
     def __len__(self) -> int:
         return len(self.start)
 
-    def get_batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
+    def get_batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
         """The items at ``indices`` collated (leading dim B), as numpy arrays."""
         idx = _check_indices(indices, len(self))
         steps, valid = _window(idx, self.horizon, self.stop)

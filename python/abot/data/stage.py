@@ -99,6 +99,8 @@ def _episode(
     length = len(actions)
     dropped: list[str] = []
     details: list[str] = []
+    unified: np.ndarray
+    ustate: np.ndarray
     unified = ustate = np.zeros((length, 14))
     mask = np.asarray(s.spec.mask, dtype=bool)
     try:

@@ -101,7 +101,8 @@ def member_features(
 def arrow_schema(features: dict[str, dict[str, Any]]) -> pa.Schema:
     """The data files' schema for ``features`` (video features have no column), with the
     ``huggingface`` metadata that ``datasets`` reads the feature types from."""
-    fields, hf = [], {}
+    fields = []
+    hf: dict[str, dict[str, Any]] = {}
     for key, f in features.items():
         if f["dtype"] == "video":
             continue

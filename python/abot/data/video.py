@@ -143,9 +143,12 @@ def stream_info(path: str | Path) -> dict[str, Any]:
     """lerobot's ``info`` entry of a video feature (codec, size, pixel format, fps)."""
     import av
 
+    # Returned after the block: PyAV's stubs type the container's __exit__ as returning bool (it
+    # returns None), so to mypy a return inside the block might be skipped.
     with av.open(str(path)) as c:
         s = c.streams.video[0]
-        return {
+        assert s.base_rate is not None  # lerobot's videos have a constant frame rate
+        info = {
             "video.height": s.height,
             "video.width": s.width,
             "video.codec": s.codec_context.codec.canonical_name,
@@ -155,6 +158,7 @@ def stream_info(path: str | Path) -> dict[str, Any]:
             "video.channels": 3,
             "has_audio": bool(c.streams.audio),
         }
+    return info
 
 
 class VideoWriter:
@@ -167,14 +171,16 @@ class VideoWriter:
         if codec not in CODECS:
             raise ValueError(f"codec must be one of {sorted(CODECS)}, got {codec!r}")
         name = CODECS[codec]
-        options = {"g": str(GOP), "crf": str(CRF)}
+        options: dict[str, object] = {"g": str(GOP), "crf": str(CRF)}
         if name == "libsvtav1":
             options["preset"] = "12"
         self.path, self.size, self.frames = Path(path), size, 0
         self._c = av.open(str(path), "w")
         from fractions import Fraction
 
-        self._s = self._c.add_stream(name, rate=Fraction(fps).limit_denominator(1001))
+        stream = self._c.add_stream(name, rate=Fraction(fps).limit_denominator(1001))
+        assert isinstance(stream, av.VideoStream)  # every codec in CODECS is a video encoder
+        self._s = stream
         self._s.width = self._s.height = size
         self._s.pix_fmt = "yuv420p"
         self._s.options = options

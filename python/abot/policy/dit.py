@@ -94,9 +94,10 @@ class Block(nn.Module):
             nn.Dropout(cfg.dropout),
             nn.Linear(hidden, w),
         )
-        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(w, 6 * w))
-        nn.init.zeros_(self.ada[1].weight)
-        nn.init.zeros_(self.ada[1].bias)
+        ada = nn.Linear(w, 6 * w)
+        self.ada = nn.Sequential(nn.SiLU(), ada)
+        nn.init.zeros_(ada.weight)
+        nn.init.zeros_(ada.bias)
 
     def forward(
         self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor, cond_pad: torch.Tensor | None
@@ -136,9 +137,10 @@ class ActionExpert(nn.Module):
         self.cond_norm = nn.LayerNorm(cfg.cond_dim, eps=1e-6)
         self.blocks = nn.ModuleList(Block(cfg, cross=i % 2 == 0) for i in range(cfg.depth))
         self.norm = nn.LayerNorm(w, elementwise_affine=False, eps=1e-6)
-        self.ada_out = nn.Sequential(nn.SiLU(), nn.Linear(w, 2 * w))
+        ada_out = nn.Linear(w, 2 * w)
+        self.ada_out = nn.Sequential(nn.SiLU(), ada_out)
         self.out = nn.Linear(w, cfg.action_dim)
-        for layer in (self.ada_out[1], self.out):
+        for layer in (ada_out, self.out):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 

@@ -21,7 +21,9 @@ def checkpoint_config(checkpoint: str | Path) -> tuple[Path, Any]:
         raise FileNotFoundError(f"{checkpoint}: no checkpoint (state.json) there")
     saved = json.loads((path / "state.json").read_text())["train"]
     known = {f.name for f in fields(TrainConfig)}
-    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in known}
+    values: dict[str, Any] = {
+        k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in known
+    }
     return path, TrainConfig(**values)
 
 
@@ -82,7 +84,7 @@ def mae_table(v: dict[str, Any]) -> str:
     """Validation MAE as a plain-text table."""
     if not v:
         return "(no validation episodes: every task has a single episode)"
-    rows = [("group", "MAE", "pos (m)", "rot (rad)", "gripper")]
+    rows: list[tuple[str, ...]] = [("group", "MAE", "pos (m)", "rot (rad)", "gripper")]
     groups = [("overall", v["overall"])]
     groups += [(f"dataset {k}", b) for k, b in v.get("datasets", {}).items()]
     groups += [(f"embodiment {k}", b) for k, b in v.get("embodiments", {}).items()]

@@ -103,6 +103,10 @@ class EmbeddedFeatures(FeatureProvider):
         shift: random-shift augmentation in pixels while training (0 off).
     """
 
+    # Buffers, registered only with a native state; declared so that they read as tensors.
+    native_mean: torch.Tensor
+    native_scale: torch.Tensor
+
     def __init__(
         self,
         cameras: Sequence[str],

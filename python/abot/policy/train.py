@@ -572,7 +572,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                 bar.update(1)
             if metrics is not None and (step % cfg.log_every == 0 or step == cfg.max_steps):
                 rate = seen / (time.perf_counter() - t0)
-                row = {
+                row: dict[str, object] = {
                     "step": step,
                     "lr": lr_at(cfg, step - 1),
                     "grad_norm": float(gnorm),

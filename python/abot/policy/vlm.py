@@ -14,12 +14,15 @@ embeddings appended after the prompt (the report's 64 action queries).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
 from abot.policy.features import IMAGE_PREFIX, FeatureProvider
+
+if TYPE_CHECKING:
+    from transformers import Qwen3VLModel
 
 LAYERS = ("last", "intermediate", "all")
 
@@ -36,7 +39,7 @@ class VLMFeatures(FeatureProvider):
 
     def __init__(
         self,
-        model: nn.Module,
+        model: Qwen3VLModel,
         processor: Any,
         cameras: tuple[str, ...] = (),
         layer: str = "last",

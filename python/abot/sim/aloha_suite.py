@@ -204,7 +204,7 @@ class _WaypointPolicy:
         for way in self.plan:
             steps = [w[0] for w in way]
             t = min(self.t, steps[-1])
-            j = max(0, np.searchsorted(steps, t, side="right") - 1)
+            j = max(0, int(np.searchsorted(steps, t, side="right")) - 1)
             k = min(j + 1, len(way) - 1)
             (t0, p0, r0, g0), (t1, p1, r1, g1) = way[j], way[k]
             f = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
@@ -276,6 +276,7 @@ class _TransferExpert(_WaypointPolicy):
             pos, g = goal, max(0.0, 1.0 - (t - self.REACH) / (self.CLOSE - self.REACH))
             self.hold = goal
         else:
+            assert self.hold is not None  # set at every step of the grasp, which comes first
             f = min(1.0, (t - self.RELEASE - 10) / 40)
             pos, g = self.hold + f * np.array([-0.1, 0, 0.02]), 0.0
         a[:3], a[3:7], a[7] = pos, _wxyz(self.side), g

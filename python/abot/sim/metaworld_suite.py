@@ -13,10 +13,14 @@ Native interface, as the env applies it:
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from metaworld.policies.policy import Policy
 
 FPS = 80
 MAX_STEPS = 500
@@ -160,7 +164,10 @@ class MetaWorldEnv:
     def expert(self) -> Any:
         from metaworld.policies import ENV_POLICY_MAP
 
-        policy = ENV_POLICY_MAP[self.task]()
+        # Each entry is a concrete subclass, but mypy joins the map's values into the abstract
+        # base's constructor, which it refuses to call.
+        make_policy: Callable[[], Policy] = ENV_POLICY_MAP[self.task]
+        policy = make_policy()
         aim_tcp = self.task in AIM_TCP
 
         def act(obs: np.ndarray) -> np.ndarray:

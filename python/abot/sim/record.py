@@ -71,7 +71,8 @@ def rollout(
     dims = list(suite.noise_dims)
     rng = np.random.default_rng([seed, 1])  # not the env's own stream, seeded with seed alone
     renderer = Renderer(suite.physics(env)[0], size) if cameras else None
-    states, actions, success, frames = [], [], [], {c: [] for c in cameras}
+    states, actions, success = [], [], []
+    frames: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
     done_at = None
     for t in range(env.max_steps):
         if renderer is not None:
@@ -173,7 +174,7 @@ def record(
     if tmp.exists():
         shutil.rmtree(tmp)
     _write(tmp, suite, kept, cameras, size)
-    summary = {
+    summary: dict[str, Any] = {
         "suite": suite.name,
         "seed": seed,
         "size": size,
