@@ -42,8 +42,9 @@ def clipped_share(metrics: Path) -> float:
 
 
 def main() -> None:
+    from abot.policy.config import TrainConfig
     from abot.policy.evaluate import closed_loop, validation_mae
-    from abot.policy.train import TrainConfig, train
+    from abot.policy.train import train
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--suite", choices=["metaworld", "aloha"], default="metaworld")

@@ -18,7 +18,8 @@ import torch
 sys.path.insert(0, os.path.dirname(__file__))
 from timing import best  # noqa: E402
 
-from abot.policy.model import AMLPolicy, PolicyConfig  # noqa: E402
+from abot.policy.config import PolicyConfig  # noqa: E402
+from abot.policy.model import AMLPolicy
 
 
 def batch(b: int, device: str) -> dict:

@@ -153,25 +153,19 @@ def _train(args: argparse.Namespace) -> int:
     import json
     from dataclasses import replace
 
-    from abot.policy.train import RECIPES, TrainConfig, override, train
+    from abot.policy.config import RECIPES, TrainConfig, override
+    from abot.policy.train import train
 
     if args.config in RECIPES:
         cfg = RECIPES[args.config]
     elif Path(args.config).is_file():
-        cfg = override(
-            TrainConfig(),
-            [f"{k}={_flat(v)}" for k, v in json.loads(Path(args.config).read_text()).items()],
-        )
+        cfg = TrainConfig.from_dict(json.loads(Path(args.config).read_text()), args.config)
     else:
         raise ValueError(f"--config {args.config!r}: not a recipe {sorted(RECIPES)} or a file")
     cfg = override(cfg, args.set)
     cfg = replace(cfg, **{k: v for k, v in (("data", args.data), ("out", args.out)) if v})
     print(train(cfg))
     return 0
-
-
-def _flat(v: object) -> str:
-    return ",".join(map(str, v)) if isinstance(v, list) else str(v)
 
 
 class _ClosedLoopExtra(TypedDict, total=False):
@@ -274,7 +268,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     fk.add_argument("--arm", default="panda", help="panda, ur5, so101 or kinova")
     fk.add_argument("--steps", type=int, default=2000, help="trajectory length")
     fk.add_argument("--seed", type=int, default=0)
-    tr = sub.add_parser("train", help="train the AML policy on a UniACT dataset")
+    from abot.policy.config import settings_help
+
+    tr = sub.add_parser(
+        "train",
+        help="train the AML policy on a UniACT dataset",
+        epilog=settings_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     tr.add_argument(
         "--config",
         default="default",

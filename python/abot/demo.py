@@ -28,6 +28,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from abot.keys import IMAGE_PREFIX
 from abot.sim.metaworld_suite import TRAIN_TASKS
 
 # An oblique view of the whole scene, and one that rides with the hand (`behindGripper`
@@ -117,10 +118,12 @@ def run(
     from abot.data.sampling import FrameIndex
     from abot.data.sampling_report import write_report
     from abot.data.source import parse_source
+    from abot.keys import META_SIM
+    from abot.policy.config import RECIPES, override
     from abot.policy.evaluate import closed_loop, mae_table, validation_mae
-    from abot.policy.train import RECIPES, override, train
+    from abot.policy.train import train
     from abot.sim.evaluate import table
-    from abot.sim.record import META_SIM, record
+    from abot.sim.record import record
 
     out = Path(out)
     t0 = time.perf_counter()
@@ -174,7 +177,7 @@ def run(
     t = time.perf_counter()
     if not (uni / "meta" / "abot_stats.json").is_file():
         src = parse_source(f"metaworld:{raw}")
-        keys = {f"observation.images.{c}": name for c, name in cameras.items()}
+        keys = {f"{IMAGE_PREFIX}{c}": name for c, name in cameras.items()}
         kept = tuple(c for c in src.exclude_cameras if c not in keys)
         src = replace(src, cameras=keys, exclude_cameras=kept)
         convert([src], uni, workers=workers)

@@ -9,8 +9,9 @@ import pytest
 import torch
 
 from abot.data.loader import RawDataset, UniActDataset
+from abot.policy.config import PolicyConfig
 from abot.policy.features import NATIVE_STD_FLOOR
-from abot.policy.model import AMLPolicy, PolicyConfig
+from abot.policy.model import AMLPolicy
 
 
 def test_native_state_is_the_recorded_observation(mw_uniact):

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 import torch
 
+from abot.policy.config import TrainConfig, override
 from abot.policy.features import EmbeddedFeatures, Fused3D, random_shift, vocabulary
-from abot.policy.train import TrainConfig, latest_checkpoint, lr_at, override, train
+from abot.policy.train import latest_checkpoint, lr_at, train
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -98,7 +99,8 @@ def test_3d_fusion_modes_with_a_stand_in_encoder(mode):
 
 @pytest.mark.parametrize("fusion", ["cross_attn", "qformer"])
 def test_a_pluggable_3d_encoder_trains_with_the_policy(fusion):
-    from abot.policy.model import AMLPolicy, PolicyConfig
+    from abot.policy.config import PolicyConfig
+    from abot.policy.model import AMLPolicy
 
     cfg = PolicyConfig(
         size="tiny",
@@ -164,7 +166,8 @@ def test_vlm_features_drive_the_action_expert(tmp_path):
     pytest.importorskip("transformers")
     from vlm_fixture import tiny_qwen3_vl
 
-    from abot.policy.model import AMLPolicy, PolicyConfig
+    from abot.policy.config import PolicyConfig
+    from abot.policy.model import AMLPolicy
 
     folder = tiny_qwen3_vl(tmp_path / "qwen")
     cfg = PolicyConfig(size="tiny", features=f"vlm:{folder}", cameras=("main",), action_queries=8)
@@ -337,7 +340,7 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     script.write_text(
         "import sys, torch\n"
         "from safetensors.torch import save_file\n"
-        "from abot.policy.train import TrainConfig, run\n"
+        "from abot.policy.config import TrainConfig\nfrom abot.policy.train import run\n"
         f"cfg = TrainConfig(data={str(mw_uniact)!r}, out={str(out)!r}, size='tiny', "
         "batch_size=4, max_steps=3, k_draws=1, val_every=100, ckpt_every=100, progress=False)\n"
         "ckpt, model = run(cfg)\n"
@@ -369,6 +372,36 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     saved = _weights(latest_checkpoint(out))
     assert all(torch.equal(saved[k], r0[k]) for k in r0)
     assert json.loads((latest_checkpoint(out) / "state.json").read_text())["step"] == 3
+
+
+def test_a_saved_policy_loads_back_without_the_trainer_files(mw_uniact, tmp_path):
+    from abot.policy.inference import TrainedPolicy
+    from abot.policy.model import AMLPolicy, read_policy_file
+
+    ckpt = train(_cfg(mw_uniact, tmp_path / "run", max_steps=3))
+    policy = AMLPolicy.from_pretrained(ckpt)  # the EMA weights, in eval mode
+    ema = _weights(ckpt, "ema")
+    assert not policy.training and policy.state_dict().keys() == ema.keys()
+    assert all(torch.equal(policy.state_dict()[k], ema[k]) for k in ema)
+    # Exported alone (no optimizer, no trainer state), it serves the same actions.
+    out = tmp_path / "exported"
+    info = read_policy_file(ckpt)
+    policy.save_pretrained(out, ckpt, (info["mode"], info["level"]))
+    assert sorted(p.name for p in out.iterdir()) == [
+        "abot_sources.json",
+        "abot_stats.json",
+        "model.safetensors",
+        "policy.json",
+    ]
+    state = np.zeros(39)
+    state[:4] = [0.0, 0.6, 0.2, 1.0]
+    images = {"corner": np.zeros((32, 32, 3), np.uint8)}
+    obs = {"state": state, "instruction": "reach the goal", "images": images}
+    a = TrainedPolicy(ckpt, steps=2).predict(obs)
+    b = TrainedPolicy(out, steps=2).predict(obs)
+    np.testing.assert_array_equal(a, b)
+    with pytest.raises(FileNotFoundError, match="not a saved policy"):
+        AMLPolicy.from_pretrained(tmp_path)
 
 
 @pytest.mark.slow
@@ -442,7 +475,8 @@ def test_the_mlp_floor_trains_validates_and_serves_like_the_flow_policy(mw_uniac
 
 
 def test_state_dropout_hides_proprioception_from_the_action_expert():
-    from abot.policy.model import AMLPolicy, PolicyConfig
+    from abot.policy.config import PolicyConfig
+    from abot.policy.model import AMLPolicy
 
     batch = _batch(b=3)
     big = {"observation.state": torch.randn(4000, 14, generator=torch.Generator().manual_seed(1))}
@@ -474,3 +508,40 @@ def test_state_dropout_hides_proprioception_from_the_action_expert():
         PolicyConfig(state_dropout=1.5)
     with pytest.raises(ValueError, match="state_token"):
         PolicyConfig(state_dropout=0.5, state_token=True)
+
+
+def test_a_saved_config_loads_back_unchanged(tmp_path):
+    from dataclasses import asdict, fields
+
+    from abot.policy.config import RECIPES, settings_help
+
+    for cfg in (TrainConfig(), *RECIPES.values(), TrainConfig(cameras=("main",), data="d")):
+        saved = json.loads(json.dumps(asdict(cfg)))  # as train() writes config.json
+        assert TrainConfig.from_dict(saved) == cfg
+    assert TrainConfig.from_dict({"cameras": None}).cameras is None  # not ('None',)
+    with pytest.raises(ValueError, match=r"config: unknown settings \['bogus'\]"):
+        TrainConfig.from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="max_steps = '3' is not a int"):
+        TrainConfig.from_dict({"max_steps": "3"})
+    text = settings_help()
+    assert all(f"  {f.name} " in text for f in fields(TrainConfig))
+
+
+def test_bad_settings_are_refused_before_any_data_is_read(tmp_path, capsys):
+    from abot.cli import main
+
+    missing = str(tmp_path / "no-such-dataset")
+    for pair, why in (
+        ("prediction=bogus", "prediction must be one of"),
+        ("norm=zscore", "norm must be one of"),
+        ("batch_size=0", "batch_size must be >= 1"),
+        ("ema=1.5", "ema must be in [0, 1)"),
+    ):
+        assert main(["train", "--data", missing, "--set", pair]) == 2
+        err = capsys.readouterr().err
+        assert why in err and "no-such-dataset" not in err, err
+    # A run's own config.json, cameras=None included, is accepted back by --config.
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"cameras": None, "data": missing, "max_steps": 1}))
+    assert main(["train", "--config", str(path)]) == 2
+    assert "no-such-dataset" in capsys.readouterr().err  # it got as far as the data

@@ -11,8 +11,9 @@ from abot.data.convert import convert
 from abot.data.lerobot_io import fixed_list, read_columns, read_info
 from abot.data.source import Source
 from abot.data.uniact import mix_columns
+from abot.keys import META_SIM
 from abot.sim import evaluate as ev
-from abot.sim.record import META_SIM, record
+from abot.sim.record import record
 from abot.sim.suites import EVAL, RECORD, episode_seed, get_suite
 
 pytestmark = pytest.mark.slow  # the simulator or whole commands, end to end

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from abot_core.codec import LEFT, POS, RIGHT, ROT
+
 # Reason codes: episodes dropped.
 EMPTY_INSTRUCTION = "empty_instruction"
 GARBLED_INSTRUCTION = "garbled_instruction"
@@ -317,12 +319,13 @@ def jump(
     """Why an episode's unified actions (T, 14) or states (T, 14) jump, or None."""
     from abot_core.kinematics import delta_eef
 
-    for arm, o in (("left", 0), ("right", 7)):
+    for arm, a in (("left", LEFT), ("right", RIGHT)):
+        o, r = a + POS, a + ROT
         if not mask[o : o + 3].any():
             continue
         moved: np.ndarray = np.zeros((0, 6))
         if len(state) > 1:
-            moved = delta_eef(state[:, o : o + 3], state[:, o + 3 : o + 6], repr="rotvec")
+            moved = delta_eef(state[:, o : o + 3], state[:, r : r + 3], repr="rotvec")
         checks = [
             (
                 "action translation",
@@ -332,7 +335,7 @@ def jump(
             ),
             (
                 "action rotation",
-                np.linalg.norm(unified[:, o + 3 : o + 6], axis=1),
+                np.linalg.norm(unified[:, r : r + 3], axis=1),
                 cfg.max_step_rad,
                 "rad",
             ),

@@ -159,7 +159,7 @@ def finish(
 ) -> tuple[Report, int]:
     """Builds the mix from the finished tasks in ``work`` and renames it to ``out``."""
     from abot.data.finalize import finalize
-    from abot.data.uniact import META_REPORT
+    from abot.keys import META_REPORT
 
     built = work / "out"
     report, frames = finalize(plan, work, built, verdicts, copy_videos)

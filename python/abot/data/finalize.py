@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from abot import keys
 from abot.data import cleaning as cl
 from abot.data import uniact as u
 from abot.data.cleaning import InstructionVerdict, Report
@@ -28,7 +29,7 @@ from abot.data.plan import Plan, SourcePlan
 from abot.data.stage import part_paths, video_part
 from abot.data.stats import QUANTILES, GroupStats
 from abot.data.video import stream_info
-from abot_core.codec import NormStats
+from abot_core.codec import UNIFIED_DIM, NormStats
 
 # Rows per statistics update.
 STATS_ROWS = 1 << 16
@@ -86,9 +87,9 @@ def finalize(
             "subtasks": list(subtasks),
             "cleaning": asdict(plan.cfg),
         }
-        (out / u.META_SOURCES).write_text(json.dumps(meta, indent=1))
-        stats.save(out / u.META_STATS)
-    report.save(out / u.META_REPORT)
+        (out / keys.META_SOURCES).write_text(json.dumps(meta, indent=1))
+        stats.save(out / keys.META_STATS)
+    report.save(out / keys.META_REPORT)
     return report, frames
 
 
@@ -97,7 +98,7 @@ def _entry(p: SourcePlan, index: int) -> dict[str, Any]:
     return {
         "index": index,
         "name": s.name,
-        "path": f"{u.DATASETS}/{s.name}",
+        "path": f"{keys.DATASETS}/{s.name}",
         "embodiment": s.embodiment,
         "root": str(s.root),
         "fps": p.fps,
@@ -120,7 +121,7 @@ def _member(
 ) -> int:
     """Writes source ``p``'s member; returns its frames (0: nothing kept, nothing written)."""
     s = p.source
-    root = out / u.DATASETS / s.name
+    root = out / keys.DATASETS / s.name
     # The member's task table: its cleaned instructions, in the source's task order.
     tasks: dict[str, int] = {}
     member_task = np.full(max(p.task_text, default=0) + 1, -1, dtype=np.int64)
@@ -154,7 +155,7 @@ def _member(
             video_key=key, chunk_index=chunk, file_index=file
         )
         dst = root / u.VIDEO_PATH.format(
-            video_key=u.IMAGE_PREFIX + names[key], chunk_index=chunk, file_index=file
+            video_key=keys.IMAGE_PREFIX + names[key], chunk_index=chunk, file_index=file
         )
         _link(src, dst, copy_videos)
     writer.close(list(tasks), {k: v.to_dict() for k, v in numbers.plain.items()})
@@ -192,13 +193,13 @@ def _parts(
         sub = np.concatenate([e["subtask_index"] for e in kept])
         table = table.set_column(
             table.schema.get_field_index("task_index"), "task_index", pa.array(task)
-        ).append_column(u.SUBTASK_INDEX, pa.array(sub))
-        numbers.add(fixed_list(table, u.ACTION), fixed_list(table, u.STATE))
+        ).append_column(keys.SUBTASK_INDEX, pa.array(sub))
+        numbers.add(fixed_list(table, keys.ACTION), fixed_list(table, keys.STATE))
         meta = []
         for e in kept:
             m: dict[str, Any] = {"tasks": e["instructions"]}
             for cam in p.cameras:
-                key = f"videos/{u.IMAGE_PREFIX}{cam.name}/"
+                key = f"videos/{keys.IMAGE_PREFIX}{cam.name}/"
                 span = e["videos"].get(cam.name)
                 if span is None:
                     continue
@@ -223,7 +224,7 @@ def _parts(
             chunk, file = divmod(files, u.CHUNKS_SIZE)
             for cam in p.cameras:
                 dst = root / u.VIDEO_PATH.format(
-                    video_key=u.IMAGE_PREFIX + cam.name, chunk_index=chunk, file_index=file
+                    video_key=keys.IMAGE_PREFIX + cam.name, chunk_index=chunk, file_index=file
                 )
                 _link(video_part(work, rank, cam.name), dst, copy=False)
             files += 1
@@ -270,7 +271,7 @@ class _Statistics:
 
     def __init__(self, stats: GroupStats, name: str, embodiment: str, mask: np.ndarray) -> None:
         self.stats, self.name, self.embodiment, self.mask = stats, name, embodiment, mask
-        self.plain = {k: NormStats(14, QUANTILES) for k in (u.ACTION, u.STATE)}
+        self.plain = {k: NormStats(UNIFIED_DIM, QUANTILES) for k in (keys.ACTION, keys.STATE)}
         self._rows: list[tuple[np.ndarray, np.ndarray]] = []
         self._n = 0
 
@@ -287,8 +288,8 @@ class _Statistics:
     def _update(self, n: int) -> None:
         action, state = (np.concatenate(x) for x in zip(*self._rows, strict=True))
         self.stats.add(self.name, self.embodiment, action[:n], state[:n], self.mask)
-        self.plain[u.ACTION].update(action[:n])
-        self.plain[u.STATE].update(state[:n])
+        self.plain[keys.ACTION].update(action[:n])
+        self.plain[keys.STATE].update(state[:n])
         self._rows, self._n = [(action[n:], state[n:])], self._n - n
 
 

@@ -35,6 +35,7 @@ import pyarrow as pa
 import torch
 from torch.utils.data import BatchSampler, DataLoader, Dataset, Sampler, SequentialSampler
 
+from abot import keys
 from abot.data import uniact as names
 from abot.data.images import resize
 from abot.data.lerobot_io import (
@@ -47,15 +48,11 @@ from abot.data.lerobot_io import (
 )
 from abot.data.stats import load_stats
 from abot.data.video import VideoFrames
-from abot_core.codec import normalize
+from abot.keys import DATASET_ID, EMBODIMENT_ID, INSTRUCTION, SUBTASK
+from abot_core.codec import GRIPPER_DIMS, normalize
 
 Mode = Literal["min_max", "quantile", "mean_std"]
 Level = Literal["dataset", "embodiment", "overall"]
-
-INSTRUCTION = "instruction"
-SUBTASK = "subtask"
-EMBODIMENT_ID = "embodiment_id"
-DATASET_ID = "dataset_id"
 
 
 def _episode_ends(episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -202,51 +199,51 @@ class UniActDataset(Dataset):
             png = [
                 c
                 for c in self.cameras
-                if c in local and info["features"][names.IMAGE_PREFIX + c]["dtype"] == "image"
+                if c in local and info["features"][keys.IMAGE_PREFIX + c]["dtype"] == "image"
             ]
             table = read_columns(
                 member,
                 [
-                    names.ACTION,
-                    names.STATE,
-                    names.ACTION_MASK,
-                    names.SUBTASK_INDEX,
+                    keys.ACTION,
+                    keys.STATE,
+                    keys.ACTION_MASK,
+                    keys.SUBTASK_INDEX,
                     "episode_index",
                     "task_index",
                     "timestamp",
-                    *([names.NATIVE_STATE] if native_state else []),
-                    *(names.IMAGE_PREFIX + c for c in png),
+                    *([keys.NATIVE_STATE] if native_state else []),
+                    *(keys.IMAGE_PREFIX + c for c in png),
                 ],
             )
             episode = fixed_list(table, "episode_index", np.int64)[:, 0]
             tasks = read_tasks(member)
             offset = len(self.tasks)
             self.tasks.update({offset + i: t for i, t in tasks.items()})
-            parts["action"].append(fixed_list(table, names.ACTION))
-            parts["state"].append(fixed_list(table, names.STATE))
-            parts["mask"].append(fixed_list(table, names.ACTION_MASK, bool))
-            parts["subtask"].append(fixed_list(table, names.SUBTASK_INDEX, np.int64)[:, 0])
+            parts["action"].append(fixed_list(table, keys.ACTION))
+            parts["state"].append(fixed_list(table, keys.STATE))
+            parts["mask"].append(fixed_list(table, keys.ACTION_MASK, bool))
+            parts["subtask"].append(fixed_list(table, keys.SUBTASK_INDEX, np.int64)[:, 0])
             parts["task"].append(fixed_list(table, "task_index", np.int64)[:, 0] + offset)
             parts["episode"].append(episode + episodes)
             if native_state:
-                parts["native"].append(fixed_list(table, names.NATIVE_STATE, np.float32))
+                parts["native"].append(fixed_list(table, keys.NATIVE_STATE, np.float32))
             episodes += int(episode.max()) + 1 if len(episode) else 0
             sizes.append((len(episode), embodiments.index(entry["embodiment"])))
             videos = None
             for c in self.cameras:
-                feat = info["features"].get(names.IMAGE_PREFIX + c)
+                feat = info["features"].get(keys.IMAGE_PREFIX + c)
                 if c not in local or feat is None:
                     per_camera[c].append(None)
                     shapes[c].append(None)
                     continue
                 shapes[c].append(tuple(feat["shape"][:2]))
                 if feat["dtype"] == "image":
-                    per_camera[c].append(_Images(table[names.IMAGE_PREFIX + c]))
+                    per_camera[c].append(_Images(table[keys.IMAGE_PREFIX + c]))
                 else:
                     videos = videos or read_episodes(member, info)
                     stamps = fixed_list(table, "timestamp")[:, 0]
                     per_camera[c].append(
-                        _Video(names.IMAGE_PREFIX + c, videos, episode, stamps, self.decoder)
+                        _Video(keys.IMAGE_PREFIX + c, videos, episode, stamps, self.decoder)
                     )
         for c in self.cameras:
             known = {s for s in shapes[c] if s is not None}
@@ -282,7 +279,7 @@ class UniActDataset(Dataset):
             if not np.isfinite(self.native).all():
                 r, dim = np.argwhere(~np.isfinite(self.native))[0]
                 raise ValueError(
-                    f"native_state: frame {r}, dim {dim} of {names.NATIVE_STATE} is "
+                    f"native_state: frame {r}, dim {dim} of {keys.NATIVE_STATE} is "
                     f"{self.native[r, dim]}; the source state holds non-finite values (only "
                     "the dims the spec maps are checked at conversion)"
                 )
@@ -293,7 +290,8 @@ class UniActDataset(Dataset):
         # Held-gripper pad rows: zero motion, the gripper of the episode's last action.
         pad = np.zeros_like(action)
         last = self.stop - 1
-        pad[:, 6], pad[:, 13] = action[last, 6], action[last, 13]
+        grip = list(GRIPPER_DIMS)
+        pad[:, grip] = action[last][:, grip]
         self.action = np.zeros(action.shape, dtype=np.float32)
         self.state = np.zeros(state.shape, dtype=np.float32)
         self.pad = np.zeros(action.shape, dtype=np.float32)
@@ -346,19 +344,19 @@ class UniActDataset(Dataset):
         idx = _check_indices(indices, len(self))
         actions, mask = self._chunks(idx)
         batch: dict[str, Any] = {
-            names.STATE: self.state[idx],
-            names.ACTION: actions,
-            names.ACTION_MASK: mask,
-            names.CAMERA_MASK: self.camera_mask[idx],
+            keys.STATE: self.state[idx],
+            keys.ACTION: actions,
+            keys.ACTION_MASK: mask,
+            keys.CAMERA_MASK: self.camera_mask[idx],
             EMBODIMENT_ID: self.embodiment[idx],
             DATASET_ID: self.dataset[idx],
             INSTRUCTION: [self.tasks[int(t)] for t in self.task[idx]],
             SUBTASK: [self.subtasks[int(s)] if s >= 0 else "" for s in self.subtask[idx]],
         }
         if self.native is not None:
-            batch[names.NATIVE_STATE] = self.native[idx]
+            batch[keys.NATIVE_STATE] = self.native[idx]
         for cam, images in self.images.items():
-            batch[names.IMAGE_PREFIX + cam] = images.batch(self.dataset[idx], self.local[idx])
+            batch[keys.IMAGE_PREFIX + cam] = images.batch(self.dataset[idx], self.local[idx])
         return batch
 
     def __getitem__(self, i: int) -> dict[str, Any]:
@@ -386,12 +384,13 @@ def _check_indices(indices: Sequence[int] | np.ndarray, n: int) -> np.ndarray:
     return idx
 
 
-def _to_torch(batch: dict[str, Any]) -> dict[str, Any]:
+def to_torch(batch: dict[str, Any]) -> dict[str, Any]:
+    """A batch's numpy arrays as tensors (sharing their memory); other values as they are."""
     return {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in batch.items()}
 
 
 def _item(batch: dict[str, Any]) -> dict[str, Any]:
-    return {k: v[0] for k, v in _to_torch(batch).items()}
+    return {k: v[0] for k, v in to_torch(batch).items()}
 
 
 class RawDataset(Dataset):
@@ -495,13 +494,13 @@ class Loader:
         b = self.batch_size
         self._base, self._consumed = int(getattr(self.sampler, "_start", 0)), 0
         for big in self._loader:
-            n = len(big[names.ACTION])
+            n = len(big[keys.ACTION])
             for i in range(0, n, b):
                 if self.drop_last and i + b > n:
                     return
                 batch = {k: v[i : i + b] for k, v in big.items()}
-                self._consumed += len(batch[names.ACTION])
-                yield _to_torch(batch)
+                self._consumed += len(batch[keys.ACTION])
+                yield to_torch(batch)
 
     def state_dict(self) -> dict[str, int]:
         """The sampler's state at what this loader has handed out (workers and prefetching

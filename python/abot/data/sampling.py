@@ -15,6 +15,9 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Sampler
 
+from abot.policy.config import INNER
+from abot_core.codec import ARM_DIM, LEFT
+
 
 @dataclass(frozen=True)
 class FrameIndex:
@@ -35,7 +38,7 @@ class FrameIndex:
             dataset=ds.dataset,
             embodiment=ds.embodiment,
             task=ds.task,
-            single_arm=~ds.mask[:, :7].any(axis=1),
+            single_arm=~ds.mask[:, LEFT : LEFT + ARM_DIM].any(axis=1),
             dataset_names=tuple(d["name"] for d in ds.meta["datasets"]),
         )
 
@@ -114,8 +117,8 @@ def _multilevel(
     weights: Mapping[str, float] | None,
     single_share: float | None,
 ) -> np.ndarray:
-    if inner not in ("task", "embodiment", "trajectory"):
-        raise ValueError(f"inner must be task, embodiment or trajectory, got {inner!r}")
+    if inner not in INNER:
+        raise ValueError(f"inner must be one of {INNER}, got {inner!r}")
     names = index.dataset_names or tuple(str(d) for d in np.unique(index.dataset))
     weights = dict(weights) if weights is not None else dict.fromkeys(names, 1.0)
     unknown = set(weights) - set(names)

@@ -21,13 +21,14 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from abot import keys
 from abot.data import cleaning as cl
 from abot.data import uniact as u
 from abot.data.images import resize
 from abot.data.lerobot_io import DatasetFormatError, EpisodeReader, fixed_list
 from abot.data.plan import Plan, SourcePlan
 from abot.data.video import VideoWriter
-from abot_core.codec import to_unified, unified_state
+from abot_core.codec import UNIFIED_DIM, to_unified, unified_state
 from abot_core.rotation import rotvec_continuous
 
 PARTS = "parts"
@@ -101,7 +102,7 @@ def _episode(
     details: list[str] = []
     unified: np.ndarray
     ustate: np.ndarray
-    unified = ustate = np.zeros((length, 14))
+    unified = ustate = np.zeros((length, UNIFIED_DIM))
     mask = np.asarray(s.spec.mask, dtype=bool)
     try:
         unified, mask = to_unified(actions, states, s.spec)
@@ -153,11 +154,11 @@ def _episode(
     if dropped:
         return record, None
     columns: dict[str, pa.Array] = {
-        u.ACTION: u.fixed(unified, pa.float64()),
-        u.STATE: u.fixed(ustate, pa.float64()),
-        u.NATIVE_STATE: u.fixed(states.astype(np.float32), pa.float32()),
-        u.ACTION_MASK: u.fixed(np.tile(mask, (length, 1)), pa.bool_()),
-        u.SOURCE_EPISODE: pa.array(np.full(length, ep, dtype=np.int64)),
+        keys.ACTION: u.fixed(unified, pa.float64()),
+        keys.STATE: u.fixed(ustate, pa.float64()),
+        keys.NATIVE_STATE: u.fixed(states.astype(np.float32), pa.float32()),
+        keys.ACTION_MASK: u.fixed(np.tile(mask, (length, 1)), pa.bool_()),
+        keys.SOURCE_EPISODE: pa.array(np.full(length, ep, dtype=np.int64)),
         "timestamp": pa.array(stamps.astype(np.float32)),
         "frame_index": pa.array(fixed_list(rows, "frame_index", np.int64)[:, 0]),
         "task_index": pa.array(task_index),
@@ -172,7 +173,7 @@ def _episode(
             videos[cam.name] = [int(chunk), int(file), float(start), float(end)]
         else:
             column = reader.rows(pos, [cam.key])[cam.key]
-            columns[u.IMAGE_PREFIX + cam.name] = column.combine_chunks()
+            columns[keys.IMAGE_PREFIX + cam.name] = column.combine_chunks()
     record["videos"] = videos
     return record, pa.table(columns)
 

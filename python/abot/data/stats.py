@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from abot_core.codec import NormStats
+from abot.keys import ACTION, STATE
+from abot_core.codec import UNIFIED_DIM, NormStats
 
-KEYS = ("action", "observation.state")
+KEYS = (ACTION, STATE)
 SKETCHES = "abot_sketches"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 
@@ -42,10 +43,10 @@ class GroupStats:
         """Adds one episode: unified actions and states (T, 14) and the action mask (14,)."""
         entry = self.datasets.setdefault(
             dataset,
-            {"embodiment": embodiment, **{k: NormStats(14, self.quantiles) for k in KEYS}},
+            {"embodiment": embodiment, **{k: NormStats(UNIFIED_DIM, self.quantiles) for k in KEYS}},
         )
-        entry["action"].update(action, mask=mask)
-        entry["observation.state"].update(state, mask=mask)
+        entry[ACTION].update(action, mask=mask)
+        entry[STATE].update(state, mask=mask)
 
     def merged(self) -> tuple[dict[str, dict[str, NormStats]], dict[str, NormStats]]:
         """Per embodiment and overall statistics."""

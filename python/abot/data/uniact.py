@@ -24,25 +24,20 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from abot.keys import (
+    ACTION,
+    ACTION_MASK,
+    IMAGE_PREFIX,
+    META_SOURCES,
+    NATIVE_STATE,
+    SOURCE_EPISODE,
+    STATE,
+    SUBTASK_INDEX,
+)
+from abot_core.codec import UNIFIED_DIM
+
 FORMAT = "uniact-2"
-# Columns of a member dataset (besides lerobot's timestamp, frame_index, episode_index, index,
-# task_index).
-ACTION = "action"
-STATE = "observation.state"
-ACTION_MASK = "action_mask"
-SOURCE_EPISODE = "source_episode_index"
-SUBTASK_INDEX = "subtask_index"
-# The source's own state vector as recorded (privileged-state policies).
-NATIVE_STATE = "observation.native_state"
-IMAGE_PREFIX = "observation.images."
-# Batch keys the loader adds.
-CAMERA_MASK = "camera_mask"
-# Files of the mix.
-META_SOURCES = "meta/abot_sources.json"
-META_STATS = "meta/abot_stats.json"
-META_REPORT = "meta/abot_cleaning_report.json"
-DATASETS = "datasets"
-# lerobot's layout and defaults.
+# lerobot's layout and defaults (the column keys and meta files are in abot.keys).
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
@@ -82,10 +77,10 @@ def member_features(
         return {"dtype": dtype, "shape": [n], "names": None}
 
     feats = {
-        ACTION: vec("float64", 14),
-        STATE: vec("float64", 14),
+        ACTION: vec("float64", UNIFIED_DIM),
+        STATE: vec("float64", UNIFIED_DIM),
         NATIVE_STATE: vec("float32", native_dim),
-        ACTION_MASK: vec("bool", 14),
+        ACTION_MASK: vec("bool", UNIFIED_DIM),
         SOURCE_EPISODE: vec("int64", 1),
         SUBTASK_INDEX: vec("int64", 1),
         **{IMAGE_PREFIX + c: f for c, f in cameras.items()},

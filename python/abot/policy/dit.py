@@ -21,6 +21,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from abot.policy.config import SIZES
+from abot_core.codec import UNIFIED_DIM
+
 
 @dataclass(frozen=True)
 class DiTConfig:
@@ -30,8 +33,8 @@ class DiTConfig:
     depth: int = 6
     heads: int = 4
     horizon: int = 16
-    action_dim: int = 14
-    state_dim: int = 14
+    action_dim: int = UNIFIED_DIM
+    state_dim: int = UNIFIED_DIM
     cond_dim: int = 256
     future_tokens: int = 4
     mlp_ratio: float = 4.0
@@ -59,6 +62,7 @@ CONFIGS: dict[str, DiTConfig] = {
     "small": DiTConfig(width=128, depth=4, heads=4, cond_dim=128, future_tokens=4),
     "base": DiTConfig(width=768, depth=16, heads=12, cond_dim=768, future_tokens=32),
 }
+assert tuple(CONFIGS) == SIZES
 
 
 def timestep_embedding(tau: torch.Tensor, dim: int, scale: float = 1000.0) -> torch.Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import functools
 import json
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -14,17 +14,14 @@ import torch
 
 def checkpoint_config(checkpoint: str | Path) -> tuple[Path, Any]:
     """The checkpoint folder and the :class:`TrainConfig` of the run that wrote it."""
-    from abot.policy.train import TrainConfig, latest_checkpoint
+    from abot.policy.config import TrainConfig
+    from abot.policy.train import latest_checkpoint
 
     path = latest_checkpoint(checkpoint)
     if path is None:
         raise FileNotFoundError(f"{checkpoint}: no checkpoint (state.json) there")
     saved = json.loads((path / "state.json").read_text())["train"]
-    known = {f.name for f in fields(TrainConfig)}
-    values: dict[str, Any] = {
-        k: (tuple(v) if isinstance(v, list) else v) for k, v in saved.items() if k in known
-    }
-    return path, TrainConfig(**values)
+    return path, TrainConfig.from_dict(saved, str(path / "state.json"))
 
 
 def validation_mae(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:

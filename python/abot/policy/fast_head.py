@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from abot_core.codec import UNIFIED_DIM
+
 PAD = -1
 
 
@@ -100,7 +102,7 @@ class FastHead(nn.Module):
 
 
 def decode_tokens(
-    tokenizer: object, tokens: Sequence[Sequence[int]], horizon: int, dim: int = 14
+    tokenizer: object, tokens: Sequence[Sequence[int]], horizon: int, dim: int = UNIFIED_DIM
 ) -> tuple[np.ndarray, np.ndarray]:
     """Actions (B, H, dim) and validity (B,) from the tokenizer's relaxed decode; invalid chunks
     are returned as decoded (padded/truncated) and must be counted, not trusted."""

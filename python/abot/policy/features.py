@@ -23,9 +23,8 @@ import numpy as np
 import torch
 from torch import nn
 
-IMAGE_PREFIX = "observation.images."
-STATE = "observation.state"
-NATIVE_STATE = "observation.native_state"
+from abot.keys import IMAGE_PREFIX, NATIVE_STATE, STATE
+from abot_core.codec import UNIFIED_DIM
 
 _WORD = re.compile(r"[a-z0-9]+")
 # Native states mix metres, radians, quaternion parts and 0-1 grippers; 1 cm (or 0.01 of a
@@ -114,7 +113,7 @@ class EmbeddedFeatures(FeatureProvider):
         dim: int = 256,
         max_words: int = 16,
         state_token: bool = False,
-        state_dim: int = 14,
+        state_dim: int = UNIFIED_DIM,
         native_state: int = 0,
         shift: int = 0,
     ) -> None:

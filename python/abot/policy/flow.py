@@ -23,8 +23,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-PREDICTIONS = ("aml", "v_pred", "a_pred")
-SCHEDULES = ("beta", "logit_normal")
+from abot.policy.config import PREDICTIONS, SCHEDULES
 
 Predictor = Callable[..., torch.Tensor]
 

@@ -23,7 +23,9 @@ import torch
 
 from abot.data.images import resize
 from abot.data.stats import load_stats_file
-from abot.policy.model import AMLPolicy, PolicyConfig
+from abot.keys import ACTION, ACTION_MASK, IMAGE_PREFIX, NATIVE_STATE, STATE
+from abot.policy.config import PolicyConfig
+from abot.policy.model import AMLPolicy, read_policy_file
 from abot_core import codec
 from abot_core.rotation import rotvec_continuous
 
@@ -52,15 +54,15 @@ class TrainedPolicy:
         ema: bool = True,
         device: str = "cpu",
     ) -> None:
-        from abot.policy.train import _load_weights, latest_checkpoint
+        from abot.policy.train import latest_checkpoint
 
         path = latest_checkpoint(checkpoint)
         if path is None:
             raise FileNotFoundError(f"{checkpoint}: no checkpoint (state.json) there")
         self.path = path
-        state = json.loads((path / "state.json").read_text())
-        self.cfg = PolicyConfig.from_dict(state["policy"])
-        self.mode, self.level = state["mode"], state["level"]
+        info = read_policy_file(path)
+        self.cfg = PolicyConfig.from_dict(info["policy"])
+        self.mode, self.level = info["mode"], info["level"]
         meta = json.loads((path / "abot_sources.json").read_text())
         names = [d["name"] for d in meta["datasets"]]
         name = dataset or names[0]
@@ -74,17 +76,13 @@ class TrainedPolicy:
             "embodiment": stats["embodiments"].get(entry.get("embodiment", ""), {}),
             "overall": stats["overall"],
         }[self.level]
-        self.action_stats, self.state_stats = group["action"], group["observation.state"]
+        self.action_stats, self.state_stats = group[ACTION], group[STATE]
         self.mask = np.asarray(self.spec.mask, dtype=bool)
         if camera_map is None:
-            inverse = {
-                v: k.removeprefix("observation.images.") for k, v in entry["cameras"].items()
-            }
+            inverse = {v: k.removeprefix(IMAGE_PREFIX) for k, v in entry["cameras"].items()}
             camera_map = {c: inverse.get(c, c) for c in self.cfg.cameras}
         self.camera_map = camera_map
-        self.model = AMLPolicy(self.cfg)
-        _load_weights(self.model, path, ema=ema)
-        self.model.eval().to(device)
+        self.model = AMLPolicy.from_pretrained(path, ema=ema).to(device)
         self.device = device
         self.steps = steps or self.cfg.steps
         self.execute, self.seed = execute, seed
@@ -104,11 +102,11 @@ class TrainedPolicy:
 
     def _unified_state(self, state: np.ndarray) -> np.ndarray:
         u = np.asarray(codec.unified_state(state[None], self.spec), dtype=np.float64)[0]
-        rot = u[[3, 4, 5, 10, 11, 12]].reshape(2, 3)
+        rot = u[list(codec.ROT_DIMS)].reshape(2, 3)
         if self._prev_rotvec is not None:
             rot = rotvec_continuous(np.stack([self._prev_rotvec, rot], axis=1))[:, 1]
         self._prev_rotvec = rot
-        u[[3, 4, 5]], u[[10, 11, 12]] = rot[0], rot[1]
+        u[list(codec.ROT_DIMS)] = rot.reshape(-1)
         return u
 
     def _batch(self, observation: dict[str, Any]) -> dict[str, Any]:
@@ -121,10 +119,10 @@ class TrainedPolicy:
         u = self._unified_state(state)
         s = codec.normalize(u[None], self.state_stats, mode=self.mode, mask=self.mask)
         batch: dict[str, Any] = {
-            "observation.state": torch.from_numpy(np.asarray(s, dtype=np.float32)),
+            STATE: torch.from_numpy(np.asarray(s, dtype=np.float32)),
             "instruction": [str(observation.get("instruction", ""))],
             "camera_mask": torch.ones(1, len(self.cfg.cameras), dtype=torch.bool),
-            "action_mask": torch.from_numpy(self.mask)[None, None],  # the robot's real dims
+            ACTION_MASK: torch.from_numpy(self.mask)[None, None],  # the robot's real dims
         }
         if self.cfg.native_state:
             if len(state) > self.cfg.native_state:
@@ -134,7 +132,7 @@ class TrainedPolicy:
                 )
             native = np.zeros((1, self.cfg.native_state), dtype=np.float32)
             native[0, : len(state)] = state
-            batch["observation.native_state"] = torch.from_numpy(native)
+            batch[NATIVE_STATE] = torch.from_numpy(native)
         images = observation.get("images", {})
         for cam in self.cfg.cameras:
             key = self.camera_map[cam]
@@ -143,7 +141,7 @@ class TrainedPolicy:
             img = np.asarray(images[key], dtype=np.uint8)[None]
             if self.cfg.image_size:  # as the loader resizes in training
                 img = resize(img, self.cfg.image_size)
-            batch["observation.images." + cam] = torch.from_numpy(
+            batch[IMAGE_PREFIX + cam] = torch.from_numpy(
                 np.ascontiguousarray(img.transpose(0, 3, 1, 2))
             )
         return batch

@@ -12,6 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from abot_core.codec import UNIFIED_DIM
+
 
 class MLPHead(nn.Module):
     """(state (B, S), cond (B, L, C), cond_mask (B, L)) → chunk (B, H, A)."""
@@ -20,8 +22,8 @@ class MLPHead(nn.Module):
         self,
         cond_dim: int,
         horizon: int,
-        state_dim: int = 14,
-        action_dim: int = 14,
+        state_dim: int = UNIFIED_DIM,
+        action_dim: int = UNIFIED_DIM,
         width: int = 512,
         depth: int = 3,
         queries: int = 4,

@@ -4,90 +4,37 @@ measured against, a plain MLP head on the same tokens (``head="mlp"``)."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from abot.keys import ACTION, ACTION_MASK, META_SOURCES, META_STATS, STATE
+from abot.policy.config import PolicyConfig
 from abot.policy.dit import CONFIGS, ActionExpert
 from abot.policy.features import EmbeddedFeatures, FeatureProvider
-from abot.policy.flow import PREDICTIONS, SCHEDULES, FlowHead
+from abot.policy.flow import FlowHead
+from abot_core.codec import UNIFIED_DIM
 
-HEADS = ("flow", "fast", "both", "mlp")
-ACTION, MASK, STATE = "action", "action_mask", "observation.state"
+# The files of a saved policy (the trainer's checkpoints add optimizer.pt and state.json).
+POLICY_FILE = "policy.json"
+WEIGHTS = "model.safetensors"
+EMA_WEIGHTS = "ema.safetensors"
 
 
-@dataclass(frozen=True)
-class PolicyConfig:
-    """Everything that fixes the network's shape and its training objective."""
-
-    size: str = "small"
-    horizon: int = 16
-    prediction: str = "aml"
-    schedule: str = "logit_normal"  # the trainer's default (train.py says why)
-    k_draws: int = 4
-    t_eps: float = 0.05
-    steps: int = 4  # Euler steps at inference
-    head: str = "flow"  # "flow", "fast", "both" or "mlp"
-    features: str = "embedded"  # or "vlm:<local folder>"
-    vlm_layer: str = "last"  # VLM features: "last", "intermediate" or "all"
-    action_queries: int = 0  # VLM features: learned queries appended to the prompt
-    # Optional 3D stream: "package.module:function" returning (encoder module, its token width);
-    # the encoder maps a batch to (B, L3, width) tokens (VGGT when a user has it).
-    encoder3d: str = ""
-    fusion: str = "cross_attn"  # "cross_attn", "concat" or "qformer"
-    cameras: tuple[str, ...] = ()
-    vocabulary: tuple[str, ...] = ()
-    state_token: bool = False
-    native_state: int = 0  # width of observation.native_state given as a token (0 off)
-    image_size: int = 0  # (square) training images; others are resized at inference
-    shift: int = 0  # random-shift augmentation in pixels; off: docs/results.md, "shift"
-    dropout: float = 0.0
-    # Share of training samples whose proprioception the action expert does not see (a learned
-    # stand-in instead); 1 drops it at inference too. From a fixed start, the hand's position
-    # along an expert's path gives away where it is heading, and an image policy that learns
-    # that shortcut never looks for its goal (docs/results.md, "proprioception").
-    state_dropout: float = 0.0
-    fast_vocab: int = 0  # FAST tokenizer vocabulary (set by the trainer)
-    fast_len: int = 0  # longest FAST sequence the token head decodes
-
-    def __post_init__(self) -> None:
-        if self.size not in CONFIGS:
-            raise ValueError(f"size must be one of {sorted(CONFIGS)}, got {self.size!r}")
-        if self.prediction not in PREDICTIONS or self.schedule not in SCHEDULES:
-            raise ValueError(
-                f"prediction must be one of {PREDICTIONS} and schedule one of {SCHEDULES}, got "
-                f"{self.prediction!r}, {self.schedule!r}"
-            )
-        if self.head not in HEADS:
-            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
-        if not 0.0 <= self.state_dropout <= 1.0:
-            raise ValueError(f"state_dropout must be in [0, 1], got {self.state_dropout}")
-        if self.state_dropout and self.state_token:
-            raise ValueError(
-                "state_dropout hides the state from the action expert only; "
-                "with state_token the features would still show it"
-            )
-        if self.horizon < 1 or self.steps < 1:
-            raise ValueError(f"horizon and steps must be >= 1, got {self.horizon}, {self.steps}")
-        if not (self.features == "embedded" or self.features.startswith("vlm:")):
-            raise ValueError(f"features must be 'embedded' or 'vlm:FOLDER', got {self.features!r}")
-        if self.native_state and self.features != "embedded":
-            raise ValueError(
-                f"native_state: only the embedded features take a native-state token, not "
-                f"{self.features!r}"
-            )
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict[str, Any]) -> PolicyConfig:
-        d = dict(d)
-        for k in ("cameras", "vocabulary"):
-            d[k] = tuple(d.get(k, ()))
-        return PolicyConfig(**d)
+def read_policy_file(folder: str | Path) -> dict[str, Any]:
+    """The config and normalisation a saved policy was written with (``policy.json``; a
+    checkpoint written before it existed keeps them in ``state.json``)."""
+    folder = Path(folder)
+    for name in (POLICY_FILE, "state.json"):
+        if (folder / name).is_file():
+            info = json.loads((folder / name).read_text())
+            return {k: info[k] for k in ("policy", "mode", "level")}
+    raise FileNotFoundError(f"{folder}: not a saved policy (no {POLICY_FILE})")
 
 
 def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
@@ -155,6 +102,54 @@ class AMLPolicy(nn.Module):
             self.mlp = MLPHead(self.features.dim, cfg.horizon, state_dim=dit.state_dim)
         self.null_state = nn.Parameter(torch.zeros(dit.state_dim)) if cfg.state_dropout else None
 
+    def save_pretrained(
+        self,
+        folder: str | Path,
+        data: str | Path,
+        norm: tuple[str, str],
+        ema: dict[str, torch.Tensor] | None = None,
+    ) -> None:
+        """Writes what inference needs into ``folder``: the weights (and their EMA), the
+        config with the normalisation ``norm`` = (mode, level), and the sources and statistics
+        of ``data``, the UniACT dataset it was trained on (or a saved policy's folder)."""
+        from safetensors.torch import save_file
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        weights = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        save_file(weights, str(folder / WEIGHTS))
+        if ema is not None:
+            save_file({k: v.cpu().contiguous() for k, v in ema.items()}, str(folder / EMA_WEIGHTS))
+        for name in (META_SOURCES, META_STATS):
+            src = Path(data) / name
+            shutil.copy(src if src.is_file() else Path(data) / Path(name).name, folder)
+        mode, level = norm
+        info = {"policy": self.cfg.to_dict(), "mode": mode, "level": level}
+        (folder / POLICY_FILE).write_text(json.dumps(info, indent=1))
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path, ema: bool = True) -> AMLPolicy:
+        """The policy :meth:`save_pretrained` wrote to ``folder`` (EMA weights when there are
+        any and ``ema``), in eval mode."""
+        info = read_policy_file(folder)
+        model = cls(PolicyConfig.from_dict(info["policy"]))
+        model.load_weights(folder, ema=ema)
+        return model.eval()
+
+    def load_weights(self, folder: str | Path, ema: bool = False) -> None:
+        """Loads the weights saved in ``folder`` (its EMA with ``ema``, when saved); keys this
+        model lacks are ignored, a shape that differs is an error."""
+        from safetensors.torch import load_file
+
+        folder = Path(folder)
+        f = folder / (EMA_WEIGHTS if ema and (folder / EMA_WEIGHTS).is_file() else WEIGHTS)
+        state = load_file(str(f))
+        own = self.state_dict()
+        bad = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
+        if bad:
+            raise ValueError(f"{f}: shapes differ from this model's for {bad[:3]}")
+        self.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
+
     def expert_state(
         self, batch: dict[str, Any], device: torch.device, generator: torch.Generator | None
     ) -> torch.Tensor:
@@ -181,7 +176,7 @@ class AMLPolicy(nn.Module):
             state = self.expert_state(batch, cond.device, generator)
             out["flow"] = self.flow.loss(
                 batch[ACTION].to(cond.device).float(),
-                batch[MASK].to(cond.device),
+                batch[ACTION_MASK].to(cond.device),
                 state,
                 shared=(cond, cond_mask),
                 generator=generator,
@@ -193,7 +188,7 @@ class AMLPolicy(nn.Module):
         if self.mlp is not None:
             state = self.expert_state(batch, cond.device, generator)
             actions = batch[ACTION].to(cond.device).float()
-            mask = batch[MASK].to(cond.device)
+            mask = batch[ACTION_MASK].to(cond.device)
             out["mlp"] = self.mlp.loss(actions, mask, state, cond, cond_mask)
         out["loss"] = sum(out.values())  # type: ignore[assignment]
         return out
@@ -216,8 +211,8 @@ class AMLPolicy(nn.Module):
             return self.mlp(state, cond, cond_mask)
         assert self.flow is not None
         b = len(state)
-        noise = torch.randn((b, self.cfg.horizon, 14), generator=generator).to(cond.device)
-        mask = batch.get(MASK)
+        noise = torch.randn((b, self.cfg.horizon, UNIFIED_DIM), generator=generator).to(cond.device)
+        mask = batch.get(ACTION_MASK)
         return self.flow.sample(
             noise.shape,
             state,

@@ -21,7 +21,7 @@ import math
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,159 +29,15 @@ import numpy as np
 import torch
 from torch import nn
 
-from abot.data.loader import _to_torch
+from abot.data.loader import to_torch
+from abot.keys import ACTION, ACTION_MASK, IMAGE_PREFIX
+from abot.policy.config import TrainConfig
 from abot.policy.features import vocabulary
-from abot.policy.model import AMLPolicy, PolicyConfig
+from abot.policy.model import POLICY_FILE, AMLPolicy
+from abot_core.codec import GRIPPER_DIMS, POS_DIMS, ROT_DIMS
 
 CHECKPOINTS = "checkpoints"
 METRICS = "metrics.jsonl"
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Settings of one training run (every field can be overridden as ``--set key=value``)."""
-
-    data: str = ""
-    out: str = "runs/train"
-    seed: int = 0
-    # policy
-    size: str = "small"
-    horizon: int = 16
-    prediction: str = "aml"
-    # Logit-normal times, not the released Beta(1.5, 1): in the recipe ablation (docs/results.md)
-    # Beta clipped 99 % of AML's steps and left it last; logit-normal gained AML 17 points
-    # closed-loop on each of three seeds (v-pred 19 on seeds 0 and 1) and cut AML's position error
-    # from 4.4 to 2.5 mm/step.
-    schedule: str = "logit_normal"
-    k_draws: int = 4
-    t_eps: float = 0.05  # AML's clamp of 1 - tau in the loss's denominator
-    steps: int = 4  # Euler steps for validation and inference
-    head: str = "flow"
-    features: str = "embedded"
-    cameras: tuple[str, ...] | None = None  # default: all of the dataset's
-    image_size: int = 0  # square size the loader resizes every camera to (0: as stored)
-    state_token: bool = False
-    native_state: bool = False  # a token of the source's own (privileged) state vector
-    vlm_layer: str = "last"
-    action_queries: int = 0
-    encoder3d: str = ""  # "package.module:function" -> (3D encoder, token width)
-    fusion: str = "cross_attn"
-    shift: int = 0  # random-shift augmentation; 4 px lost to 0 on both seeds (docs/results.md)
-    dropout: float = 0.0
-    state_dropout: float = 0.0  # share of samples trained without proprioception (1: never)
-    fast_scale: float = 10.0
-    fast_vocab: int = 1024
-    # data
-    sampling: str = "multilevel"
-    inner: str = "task"
-    norm: str = "min_max"
-    val_split: str = "per_task:1"  # SplitRule kind:n for every dataset
-    batch_size: int = 64
-    workers: int = 0
-    # optimisation
-    max_steps: int = 2000
-    lr: float = 3e-4
-    min_lr: float = 3e-5
-    warmup: int = 100
-    weight_decay: float = 0.01
-    clip: float = 1.0
-    ema: float = 0.0  # decay; 0 off
-    action_noise: float = 0.0  # std of noise added to the normalised target chunk (SFT)
-    init: str = ""  # checkpoint whose weights start the run (stage 2)
-    # bookkeeping
-    log_every: int = 20
-    val_every: int = 500
-    val_frames: int = 256
-    ckpt_every: int = 500
-    keep: int = 2
-    device: str = "auto"
-    progress: bool = True
-
-    def policy_config(
-        self,
-        cameras: tuple[str, ...],
-        vocabulary: tuple[str, ...],
-        image_size: int,
-        native_dim: int = 0,
-    ) -> PolicyConfig:
-        return PolicyConfig(
-            image_size=image_size,
-            native_state=native_dim,
-            size=self.size,
-            horizon=self.horizon,
-            prediction=self.prediction,
-            schedule=self.schedule,
-            k_draws=self.k_draws,
-            t_eps=self.t_eps,
-            steps=self.steps,
-            head=self.head,
-            features=self.features,
-            cameras=cameras,
-            vocabulary=vocabulary,
-            state_token=self.state_token,
-            shift=self.shift,
-            dropout=self.dropout,
-            state_dropout=self.state_dropout,
-            vlm_layer=self.vlm_layer,
-            action_queries=self.action_queries,
-            encoder3d=self.encoder3d,
-            fusion=self.fusion,
-        )
-
-
-RECIPES: dict[str, TrainConfig] = {
-    "default": TrainConfig(),
-    "pretrain": TrainConfig(head="both", lr=3e-4, max_steps=20_000, ema=0.999),
-    "sft": TrainConfig(
-        lr=5e-5, min_lr=5e-6, warmup=50, dropout=0.1, action_noise=0.02, max_steps=5_000, ema=0.999
-    ),
-    # make demo: the small policy from two cameras, proprioception and the instruction; two
-    # noise draws per sample (not 4) to fit about 20 minutes on 2 CPU cores; half the samples
-    # without proprioception, so that the policy looks for its goal (docs/results.md).
-    "demo": TrainConfig(
-        size="small",
-        state_dropout=0.5,
-        k_draws=2,
-        log_every=50,
-        batch_size=64,
-        max_steps=3000,
-        lr=5e-4,
-        min_lr=2e-5,
-        warmup=200,
-        ema=0.995,
-        val_every=1000,
-        ckpt_every=500,
-        workers=1,
-    ),
-}
-
-
-def override(cfg: TrainConfig, pairs: list[str]) -> TrainConfig:
-    """``cfg`` with ``key=value`` pairs applied, each value parsed as its field's type."""
-    kinds = {f.name: f for f in fields(TrainConfig)}
-    values: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or key not in kinds:
-            raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {sorted(kinds)}")
-        default = getattr(TrainConfig(), key)
-        kind = str(kinds[key].type)
-        try:
-            if "tuple" in kind:
-                values[key] = tuple(x for x in raw.split(",") if x)
-            elif isinstance(default, bool):
-                if raw.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                values[key] = raw.lower() in ("true", "1")
-            elif isinstance(default, int):
-                values[key] = int(raw)
-            elif isinstance(default, float):
-                values[key] = float(raw)
-            else:
-                values[key] = raw
-        except ValueError:
-            raise ValueError(f"--set {pair!r}: {raw!r} is not a valid {kind}") from None
-    return replace(cfg, **values)
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
@@ -250,7 +106,7 @@ class Data:
         self.val_frames = frames[take] if len(frames) else frames
         self.cameras = tuple(self.ds.cameras)
         first = self.ds.get_batch([0])
-        shapes = {first["observation.images." + c].shape[-2:] for c in self.cameras}
+        shapes = {first[IMAGE_PREFIX + c].shape[-2:] for c in self.cameras}
         if any(h != w for h, w in shapes):
             raise ValueError(
                 f"cameras {list(self.cameras)} are stored at {sorted(shapes)}; the policy takes "
@@ -270,7 +126,7 @@ def _fast_tokenizer(cfg: TrainConfig, data: Data, out: Path) -> tuple[Any, int]:
         rng = np.random.default_rng(cfg.seed)
         keep = np.setdiff1d(np.arange(len(data.ds)), data.val_frames)
         idx = rng.choice(keep, size=min(5000, len(keep)), replace=False)
-        chunks = data.ds.get_batch(np.sort(idx))["action"].astype(np.float64)
+        chunks = data.ds.get_batch(np.sort(idx))[ACTION].astype(np.float64)
         tok = FastTokenizer.fit(chunks, scale=cfg.fast_scale, vocab_size=cfg.fast_vocab)
         tok.save(path)
         longest = max(len(t) for t in tok.encode(chunks))
@@ -296,9 +152,10 @@ def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]
 
 
 def latest_checkpoint(out: str | Path) -> Path | None:
-    """The newest complete checkpoint under ``out`` (or ``out`` itself if it is one)."""
+    """The newest complete checkpoint under ``out`` (or ``out`` itself if it is one, or a
+    policy folder written by :meth:`AMLPolicy.save_pretrained`)."""
     out = Path(out)
-    if (out / "state.json").is_file():
+    if (out / "state.json").is_file() or (out / POLICY_FILE).is_file():
         return out
     found = sorted((out / CHECKPOINTS).glob("step_*/state.json")) if out.is_dir() else []
     return found[-1].parent if found else None
@@ -316,16 +173,10 @@ def _save(
     cfg: TrainConfig,
     keep: int,
 ) -> Path:
-    from safetensors.torch import save_file
-
     final = out / CHECKPOINTS / f"step_{step:07d}"
     tmp = final.with_name(final.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(weights, str(tmp / "model.safetensors"))
-    if ema is not None:
-        save_file({k: v.cpu().contiguous() for k, v in ema.items()}, str(tmp / "ema.safetensors"))
+    model.save_pretrained(tmp, cfg.data, (data.ds.mode, data.ds.level), ema)
     torch.save(
         {
             "optimizer": opt.state_dict(),
@@ -334,8 +185,6 @@ def _save(
         },
         tmp / "optimizer.pt",
     )
-    for name in ("abot_sources.json", "abot_stats.json"):
-        shutil.copy(Path(cfg.data) / "meta" / name, tmp / name)
     if (out / "fast_tokenizer").is_dir():
         shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
     state = {
@@ -354,20 +203,6 @@ def _save(
     return final
 
 
-def _load_weights(model: nn.Module, path: Path, ema: bool = False) -> None:
-    from safetensors.torch import load_file
-
-    f = path / (
-        "ema.safetensors" if ema and (path / "ema.safetensors").is_file() else "model.safetensors"
-    )
-    state = load_file(str(f))
-    own = model.state_dict()
-    bad = [k for k, v in state.items() if k in own and own[k].shape != v.shape]
-    if bad:
-        raise ValueError(f"{f}: shapes differ from this model's for {bad[:3]}")
-    model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False)
-
-
 @torch.no_grad()
 def validate_fast(model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any) -> dict[str, Any]:
     """The FAST head on the validation frames: greedy tokens decoded by the tokenizer's
@@ -380,13 +215,13 @@ def validate_fast(model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any
     failures, errs = 0, []
     for i in range(0, len(data.val_frames), cfg.batch_size):
         batch = data.ds.get_batch(data.val_frames[i : i + cfg.batch_size])
-        tb = _to_torch(batch)
+        tb = to_torch(batch)
         actions, valid = decode_tokens(tokenizer, model.sample_tokens(tb), cfg.horizon)
         failures += int((~valid).sum())
         d = batch["dataset_id"]
         p_u = data.ds.unnormalize_actions(actions, d)
-        t_u = data.ds.unnormalize_actions(batch["action"], d)
-        m = batch["action_mask"] & valid[:, None, None]
+        t_u = data.ds.unnormalize_actions(batch[ACTION], d)
+        m = batch[ACTION_MASK] & valid[:, None, None]
         errs.append(np.abs(p_u - t_u)[m])
     model.train(was)
     e = np.concatenate(errs) if errs else np.zeros(0)
@@ -414,18 +249,18 @@ def validate(
     for i in range(0, len(data.val_frames), cfg.batch_size):
         idx = data.val_frames[i : i + cfg.batch_size]
         batch = data.ds.get_batch(idx)
-        tb = _to_torch(batch)
+        tb = to_torch(batch)
         pred = model.sample(tb, steps=cfg.steps, generator=gen).float().cpu().numpy()
         d = batch["dataset_id"]
         p_u = data.ds.unnormalize_actions(pred, d)
-        t_u = data.ds.unnormalize_actions(batch["action"], d)
+        t_u = data.ds.unnormalize_actions(batch[ACTION], d)
         errs.append(np.abs(p_u - t_u))
-        masks.append(batch["action_mask"])
+        masks.append(batch[ACTION_MASK])
         ds_ids.append(d)
         emb_ids.append(batch["embodiment_id"])
     err, mask = np.concatenate(errs), np.concatenate(masks)
     ds_id, emb_id = np.concatenate(ds_ids), np.concatenate(emb_ids)
-    dims = {"pos": [0, 1, 2, 7, 8, 9], "rot": [3, 4, 5, 10, 11, 12], "grip": [6, 13]}
+    dims = {"pos": list(POS_DIMS), "rot": list(ROT_DIMS), "grip": list(GRIPPER_DIMS)}
 
     def block(rows: np.ndarray) -> dict[str, float]:
         e, m = err[rows], mask[rows]
@@ -482,14 +317,14 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         src = latest_checkpoint(cfg.init)
         if src is None:
             raise FileNotFoundError(f"init {cfg.init!r}: no checkpoint there")
-        _load_weights(model, src, ema=True)
+        model.load_weights(src, ema=True)
     ema = {k: v.detach().clone() for k, v in model.state_dict().items()} if cfg.ema > 0 else None
     buffers = {k for k, _ in model.named_buffers()}  # constants: copied, not averaged
     opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
     step = 0
     if resume is not None:
         state = json.loads((resume / "state.json").read_text())
-        _load_weights(model, resume)
+        model.load_weights(resume)
         if ema is not None and (resume / "ema.safetensors").is_file():
             from safetensors.torch import load_file
 
@@ -547,11 +382,11 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             for g in opt.param_groups:
                 g["lr"] = lr_at(cfg, step)
             if cfg.action_noise > 0:
-                noise = torch.randn(batch["action"].shape, generator=gen) * cfg.action_noise
-                batch["action"] = batch["action"] + noise * batch["action_mask"]
+                noise = torch.randn(batch[ACTION].shape, generator=gen) * cfg.action_noise
+                batch[ACTION] = batch[ACTION] + noise * batch[ACTION_MASK]
             fast_targets, cut = None, 0
             if tokenizer is not None:
-                seqs = tokenizer.encode(batch["action"].double().numpy())
+                seqs = tokenizer.encode(batch[ACTION].double().numpy())
                 cut = sum(len(t) > pcfg.fast_len for t in seqs)
                 fast_targets = model.fast.targets(seqs)  # type: ignore[union-attr]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
@@ -567,7 +402,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                     if copied[0]:
                         torch._foreach_copy_(copied[0], copied[1])
             step += 1
-            seen += len(batch["action"]) * world
+            seen += len(batch[ACTION]) * world
             if bar is not None:
                 bar.update(1)
             if metrics is not None and (step % cfg.log_every == 0 or step == cfg.max_steps):

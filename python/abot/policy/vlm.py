@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import nn
 
-from abot.policy.features import IMAGE_PREFIX, FeatureProvider
+from abot.keys import IMAGE_PREFIX
+from abot.policy.features import FeatureProvider
 
 if TYPE_CHECKING:
     from transformers import Qwen3VLModel

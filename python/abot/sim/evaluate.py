@@ -62,7 +62,7 @@ class Replay:
     def from_dataset(root: str | Path) -> Replay:
         """The actions of a dataset written by ``abot sim record``."""
         from abot.data.lerobot_io import fixed_list, read_columns
-        from abot.sim.record import META_SIM
+        from abot.keys import META_SIM
 
         meta = json.loads((Path(root) / META_SIM).read_text())
         table = read_columns(Path(root), ["action", "episode_index"])

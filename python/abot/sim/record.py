@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from abot.keys import META_SIM
 from abot.sim.render import check_rendering
 from abot.sim.suites import RECORD, episode_seed, get_suite, run_parallel
 
-META_SIM = "meta/abot_sim.json"
 # Steps recorded after the task first succeeds, so a policy also learns to finish calmly.
 AFTER_SUCCESS = 10
 
