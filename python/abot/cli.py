@@ -258,7 +258,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a training setting (abot.policy.train.TrainConfig)",
+        help="override a training setting (abot.policy.config.TrainConfig)",
     )
     fk = sub.add_parser(
         "fk-demo",
@@ -288,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a setting of abot.policy.train.TrainConfig",
+        help="override a setting of abot.policy.config.TrainConfig",
     )
     evp = sub.add_parser("eval", help="validation MAE and closed-loop success of a checkpoint")
     evp.add_argument("checkpoint", help="a checkpoint folder or a training run folder")

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 import torch
 
+from abot.policy.checkpoint import latest_checkpoint
 from abot.policy.config import TrainConfig, override
 from abot.policy.features import EmbeddedFeatures, Fused3D, random_shift, vocabulary
-from abot.policy.train import latest_checkpoint, lr_at, train
+from abot.policy.train import lr_at, train
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -295,7 +296,8 @@ def test_fast_validation_counts_the_chunks_that_do_not_decode(mw_uniact, tmp_pat
     # A stand-in head that answers one chunk in four with a sequence that cannot decode and the
     # rest with the tokenizer's own encoding of the truth: exactly those must be counted as
     # failures, and the MAE over the others is FAST's quantisation error alone.
-    from abot.policy.train import Data, validate_fast
+    from abot.policy.data import Data
+    from abot.policy.validation import validate_fast
     from abot_core.fast import FastTokenizer
 
     cfg = _cfg(mw_uniact, tmp_path / "fast", head="fast", max_steps=1, fast_vocab=256)

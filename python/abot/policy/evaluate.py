@@ -14,8 +14,8 @@ import torch
 
 def checkpoint_config(checkpoint: str | Path) -> tuple[Path, Any]:
     """The checkpoint folder and the :class:`TrainConfig` of the run that wrote it."""
+    from abot.policy.checkpoint import latest_checkpoint
     from abot.policy.config import TrainConfig
-    from abot.policy.train import latest_checkpoint
 
     path = latest_checkpoint(checkpoint)
     if path is None:
@@ -26,8 +26,9 @@ def checkpoint_config(checkpoint: str | Path) -> tuple[Path, Any]:
 
 def validation_mae(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
     """Validation MAE of the checkpoint (EMA weights if any) on its run's held-out episodes."""
+    from abot.policy.data import Data
     from abot.policy.inference import TrainedPolicy
-    from abot.policy.train import Data, validate
+    from abot.policy.validation import validate
 
     path, cfg = checkpoint_config(checkpoint)
     if not Path(cfg.data).is_dir():

@@ -54,7 +54,7 @@ class TrainedPolicy:
         ema: bool = True,
         device: str = "cpu",
     ) -> None:
-        from abot.policy.train import latest_checkpoint
+        from abot.policy.checkpoint import latest_checkpoint
 
         path = latest_checkpoint(checkpoint)
         if path is None:

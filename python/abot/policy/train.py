@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -29,14 +28,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from abot.data.loader import to_torch
-from abot.keys import ACTION, ACTION_MASK, IMAGE_PREFIX
+from abot.keys import ACTION, ACTION_MASK
+from abot.policy.checkpoint import CHECKPOINTS, latest_checkpoint, save_checkpoint
 from abot.policy.config import TrainConfig
-from abot.policy.features import vocabulary
-from abot.policy.model import POLICY_FILE, AMLPolicy
-from abot_core.codec import GRIPPER_DIMS, POS_DIMS, ROT_DIMS
+from abot.policy.data import Data
+from abot.policy.model import AMLPolicy
+from abot.policy.validation import validate, validate_fast
 
-CHECKPOINTS = "checkpoints"
 METRICS = "metrics.jsonl"
 
 
@@ -62,58 +60,6 @@ def _device(cfg: TrainConfig, rank: int) -> torch.device:
     if torch.cuda.is_available():
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
     return torch.device("cpu")
-
-
-def _split_rule(text: str) -> Any:
-    from abot.data.split import SplitRule
-
-    kind, _, n = text.partition(":")
-    try:
-        return SplitRule(kind, int(n or 1))
-    except ValueError as e:
-        raise ValueError(f"val_split {text!r}: expected KIND:N ({e})") from None
-
-
-class Data:
-    """The dataset, its train/validation split and the training sampler of one rank."""
-
-    def __init__(self, cfg: TrainConfig, rank: int, world: int) -> None:
-        from abot.data.loader import UniActDataset
-        from abot.data.sampling import FrameIndex, FrameSampler, frame_probabilities
-        from abot.data.split import validation_episodes
-
-        if not cfg.data:
-            raise ValueError("TrainConfig.data: give the UniACT dataset folder (--data)")
-        self.ds = UniActDataset(
-            cfg.data,
-            horizon=cfg.horizon,
-            mode=cfg.norm,  # type: ignore[arg-type]
-            cameras=None if cfg.cameras is None else list(cfg.cameras),
-            native_state=cfg.native_state,
-            image_size=cfg.image_size or None,
-        )
-        index = FrameIndex.from_dataset(self.ds)
-        rule = _split_rule(cfg.val_split)
-        self.val_episodes = validation_episodes(
-            index, {n: rule for n in index.dataset_names}, seed=cfg.seed
-        )
-        val = index.restrict(self.val_episodes)
-        self.train_frames = ~val
-        p = frame_probabilities(index, cfg.sampling, keep=~val, inner=cfg.inner)
-        self.sampler = FrameSampler(p, seed=cfg.seed, rank=rank, world_size=world)
-        frames = np.flatnonzero(val)
-        take = np.linspace(0, len(frames) - 1, min(cfg.val_frames, len(frames))).astype(int)
-        self.val_frames = frames[take] if len(frames) else frames
-        self.cameras = tuple(self.ds.cameras)
-        first = self.ds.get_batch([0])
-        shapes = {first[IMAGE_PREFIX + c].shape[-2:] for c in self.cameras}
-        if any(h != w for h, w in shapes):
-            raise ValueError(
-                f"cameras {list(self.cameras)} are stored at {sorted(shapes)}; the policy takes "
-                "square images: set image_size"
-            )
-        self.image_size = max((w for _, w in shapes), default=0)
-        self.vocabulary = tuple(vocabulary(list(self.ds.tasks.values())))
 
 
 def _fast_tokenizer(cfg: TrainConfig, data: Data, out: Path) -> tuple[Any, int]:
@@ -149,134 +95,6 @@ def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]
     decay = [p for p in model.parameters() if p.ndim >= 2]
     rest = [p for p in model.parameters() if p.ndim < 2]
     return [{"params": decay, "weight_decay": weight_decay}, {"params": rest, "weight_decay": 0.0}]
-
-
-def latest_checkpoint(out: str | Path) -> Path | None:
-    """The newest complete checkpoint under ``out`` (or ``out`` itself if it is one, or a
-    policy folder written by :meth:`AMLPolicy.save_pretrained`)."""
-    out = Path(out)
-    if (out / "state.json").is_file() or (out / POLICY_FILE).is_file():
-        return out
-    found = sorted((out / CHECKPOINTS).glob("step_*/state.json")) if out.is_dir() else []
-    return found[-1].parent if found else None
-
-
-def _save(
-    out: Path,
-    step: int,
-    model: AMLPolicy,
-    ema: dict[str, torch.Tensor] | None,
-    opt: torch.optim.Optimizer,
-    data: Data,
-    loader: Any,
-    gen: torch.Generator,
-    cfg: TrainConfig,
-    keep: int,
-) -> Path:
-    final = out / CHECKPOINTS / f"step_{step:07d}"
-    tmp = final.with_name(final.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    model.save_pretrained(tmp, cfg.data, (data.ds.mode, data.ds.level), ema)
-    torch.save(
-        {
-            "optimizer": opt.state_dict(),
-            "torch_rng": torch.get_rng_state(),
-            "generator": gen.get_state(),
-        },
-        tmp / "optimizer.pt",
-    )
-    if (out / "fast_tokenizer").is_dir():
-        shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
-    state = {
-        "step": step,
-        "train": asdict(cfg),
-        "policy": model.cfg.to_dict(),
-        "sampler": loader.state_dict(),
-        "mode": data.ds.mode,
-        "level": data.ds.level,
-    }
-    (tmp / "state.json").write_text(json.dumps(state, indent=1))
-    os.replace(tmp, final)
-    done = sorted((out / CHECKPOINTS).glob("step_???????"))
-    for old in done[:-keep]:
-        shutil.rmtree(old)
-    return final
-
-
-@torch.no_grad()
-def validate_fast(model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any) -> dict[str, Any]:
-    """The FAST head on the validation frames: greedy tokens decoded by the tokenizer's
-    relaxed decode; chunks that do not decode are counted (never scored as zero actions), the
-    MAE (unified units) is over the ones that do."""
-    from abot.policy.fast_head import decode_tokens
-
-    was = model.training
-    model.eval()
-    failures, errs = 0, []
-    for i in range(0, len(data.val_frames), cfg.batch_size):
-        batch = data.ds.get_batch(data.val_frames[i : i + cfg.batch_size])
-        tb = to_torch(batch)
-        actions, valid = decode_tokens(tokenizer, model.sample_tokens(tb), cfg.horizon)
-        failures += int((~valid).sum())
-        d = batch["dataset_id"]
-        p_u = data.ds.unnormalize_actions(actions, d)
-        t_u = data.ds.unnormalize_actions(batch[ACTION], d)
-        m = batch[ACTION_MASK] & valid[:, None, None]
-        errs.append(np.abs(p_u - t_u)[m])
-    model.train(was)
-    e = np.concatenate(errs) if errs else np.zeros(0)
-    n = len(data.val_frames)
-    return {
-        "chunks": n,
-        "decode_failures": failures,
-        "mae": float(e.mean()) if len(e) else float("nan"),
-    }
-
-
-@torch.no_grad()
-def validate(
-    model: AMLPolicy, data: Data, cfg: TrainConfig, device: torch.device
-) -> dict[str, Any]:
-    """Validation MAE of the sampled chunks in unified units, overall and per dataset and
-    embodiment, over the valid (unmasked, in-episode) entries; also split by position (m),
-    rotation (rad) and gripper."""
-    if not len(data.val_frames) or (model.flow is None and model.mlp is None):
-        return {}
-    was = model.training
-    model.eval()
-    gen = torch.Generator().manual_seed(cfg.seed)
-    errs, masks, ds_ids, emb_ids = [], [], [], []
-    for i in range(0, len(data.val_frames), cfg.batch_size):
-        idx = data.val_frames[i : i + cfg.batch_size]
-        batch = data.ds.get_batch(idx)
-        tb = to_torch(batch)
-        pred = model.sample(tb, steps=cfg.steps, generator=gen).float().cpu().numpy()
-        d = batch["dataset_id"]
-        p_u = data.ds.unnormalize_actions(pred, d)
-        t_u = data.ds.unnormalize_actions(batch[ACTION], d)
-        errs.append(np.abs(p_u - t_u))
-        masks.append(batch[ACTION_MASK])
-        ds_ids.append(d)
-        emb_ids.append(batch["embodiment_id"])
-    err, mask = np.concatenate(errs), np.concatenate(masks)
-    ds_id, emb_id = np.concatenate(ds_ids), np.concatenate(emb_ids)
-    dims = {"pos": list(POS_DIMS), "rot": list(ROT_DIMS), "grip": list(GRIPPER_DIMS)}
-
-    def block(rows: np.ndarray) -> dict[str, float]:
-        e, m = err[rows], mask[rows]
-        out = {"mae": float(e[m].mean()) if m.any() else float("nan")}
-        for name, cols in dims.items():
-            mm = m[..., cols]
-            out[f"mae_{name}"] = float(e[..., cols][mm].mean()) if mm.any() else float("nan")
-        return out
-
-    names = [d["name"] for d in data.ds.meta["datasets"]]
-    embodiments = list(data.ds.meta["embodiments"])
-    result: dict[str, Any] = {"overall": block(np.ones(len(err), dtype=bool))}
-    result["datasets"] = {names[int(d)]: block(ds_id == d) for d in np.unique(ds_id)}
-    result["embodiments"] = {embodiments[int(e)]: block(emb_id == e) for e in np.unique(emb_id)}
-    model.train(was)
-    return result
 
 
 def train(cfg: TrainConfig) -> Path:
@@ -433,7 +251,9 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                     metrics.flush()
             if step % cfg.ckpt_every == 0 or step == cfg.max_steps:
                 if rank == 0:
-                    last = _save(out, step, model, ema, opt, data, loader, gen, cfg, cfg.keep)
+                    last = save_checkpoint(
+                        out, step, model, ema, opt, data, loader, gen, cfg, cfg.keep
+                    )
                 _barrier()
         else:
             data.sampler.set_epoch(data.sampler.epoch + 1)
