@@ -3,6 +3,7 @@
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
+SYSTEM := $(VENV)/.system-stamp
 DEPS := $(VENV)/.deps-stamp
 BUILD := $(VENV)/.build-stamp
 RUST_SRC := $(shell find crates -path '*/fuzz' -prune -o \( -name '*.rs' -o -name Cargo.toml \) -print) \
@@ -23,7 +24,18 @@ help: ## list the targets
 $(PY):
 	python3 -m venv $(VENV)
 
-$(DEPS): requirements.txt | $(PY)
+# FFmpeg's shared libraries (Debian 12), for torchcodec: its wheel ships none, and the loader
+# decodes with it when they are there (PyAV, with its own FFmpeg, otherwise).
+FFMPEG_LIBS := libavcodec59 libavformat59 libavutil57 libswscale6 libswresample4 libavdevice59 \
+               libavfilter8
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+$(SYSTEM): | $(PY)
+	dpkg -s $(FFMPEG_LIBS) >/dev/null 2>&1 || { $(SUDO) apt-get update -q && \
+	    $(SUDO) apt-get install -y -q --no-install-recommends $(FFMPEG_LIBS); }
+	touch $@
+
+$(DEPS): requirements.txt $(SYSTEM) | $(PY)
 	$(PY) -m pip install -q --no-cache-dir --upgrade pip
 	$(PY) -m pip install -q --no-cache-dir -r requirements.txt
 	touch $@

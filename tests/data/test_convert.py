@@ -451,6 +451,7 @@ def test_frames_are_the_sources_bit_for_bit(tmp_path, videos):
     a = LeRobotDataset("x/src", root=root, **backend)
     b = LeRobotDataset("x/out", root=member, **backend)
     ours = UniActDataset(out)
+    assert ours.decoder.backend == "torchcodec"  # the loader's decoder when FFmpeg is there
     assert b.num_episodes == 4 and len(b) == len(ours) == 48
     src_rows = {}  # (source episode, frame) -> source dataset index
     for i in range(len(a)):
@@ -568,3 +569,25 @@ def test_the_convert_command(tmp_path, libero_root, capsys):
     err = capsys.readouterr().err
     assert "nonexistent: missing_source: /nonexistent: no such folder" in err
     assert "ambiguous_spec" not in err
+
+
+def test_both_decoders_serve_the_same_frames(tmp_path):
+    import av
+
+    from abot.data.fixtures import write_libero
+    from abot.data.video import VideoError, VideoFrames
+
+    root = write_libero(tmp_path / "src", episodes=2, length=12, size=32, videos=True, fps=10)
+    (path,) = sorted(root.rglob("observation.images.image/**/*.mp4"))
+    with av.open(str(path)) as c:
+        n = c.streams.video[0].frames
+    times = np.array([5, 0, 5, n - 1, 3, 17]) / 10  # out of order, repeated, the last
+    pyav, tc = VideoFrames(backend="pyav"), VideoFrames(backend="torchcodec")
+    a, b = pyav.frames(path, times), tc.frames(path, times)
+    assert len(a) == len(b) == 6 and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not np.array_equal(a[0], a[1])  # different frames, not one served twice
+    for dec in (pyav, tc):
+        with pytest.raises(VideoError, match=r"no frame within 0.0001 s of 0\.\d+ s"):
+            dec.frames(path, [0.05])  # between two frames at 10 fps
+    with pytest.raises(ValueError, match="backend must be"):
+        VideoFrames(backend="ffmpeg")

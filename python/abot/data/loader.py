@@ -183,7 +183,7 @@ class UniActDataset(Dataset):
             raise ValueError(f"cameras {sorted(unknown)} not in the dataset; it has {all_cams}")
         entries = self.meta["datasets"]
         embodiments = list(self.meta["embodiments"])
-        self.decoder = VideoFrames(max_open=64)
+        self.decoder = VideoFrames(max_open=64, backend="auto")
         parts: dict[str, list[np.ndarray]] = {
             k: [] for k in ("action", "state", "mask", "subtask", "task", "episode", "native")
         }
