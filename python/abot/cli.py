@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import fields
 from pathlib import Path
 from typing import TYPE_CHECKING, TypedDict
 
@@ -18,21 +17,10 @@ if TYPE_CHECKING:
 
 def _cleaning(pairs: list[str]) -> CleaningConfig:
     from abot.data.cleaning import CleaningConfig
+    from abot.policy.config import override
 
-    kinds = {f.name: f.type for f in fields(CleaningConfig)}
-    values: dict[str, object] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or key not in kinds or key == "languages":
-            raise ValueError(
-                f"--clean {pair!r}: expected KEY=VALUE with KEY one of "
-                f"{sorted(k for k in kinds if k != 'languages')}"
-            )
-        try:
-            values[key] = int(raw) if kinds[key] == "int" else float(raw)
-        except ValueError:
-            raise ValueError(f"--clean {pair!r}: {raw!r} is not a number") from None
-    return CleaningConfig(**values)  # type: ignore[arg-type]
+    cfg: CleaningConfig = override(CleaningConfig(), pairs, "--clean")
+    return cfg
 
 
 def _convert(args: argparse.Namespace) -> int:

@@ -451,7 +451,7 @@ def test_frames_are_the_sources_bit_for_bit(tmp_path, videos):
     a = LeRobotDataset("x/src", root=root, **backend)
     b = LeRobotDataset("x/out", root=member, **backend)
     ours = UniActDataset(out)
-    assert ours.decoder.backend == "torchcodec"  # the loader's decoder when FFmpeg is there
+    assert ours.decoders["main"].backend == "torchcodec"  # the loader's, when FFmpeg is there
     assert b.num_episodes == 4 and len(b) == len(ours) == 48
     src_rows = {}  # (source episode, frame) -> source dataset index
     for i in range(len(a)):

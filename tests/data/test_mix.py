@@ -80,10 +80,14 @@ def test_the_loader_serves_every_camera_at_one_size(three):
         stored = native[d].get_batch([i])["observation.images.main"][0].transpose(1, 2, 0)
         want = resize(stored[None], 32)[0].transpose(2, 0, 1)
         assert np.array_equal(batch["observation.images.main"][k], want), i
-    # Workers decode and resize the same frames.
-    loader = make_loader(ds, batch_size=6, sampler=idx, num_workers=2)
-    got = next(iter(loader))
-    assert np.array_equal(got["observation.images.main"].numpy(), batch["observation.images.main"])
+    # Workers, and the cameras' threads of a loader without workers, serve the same frames.
+    for workers, threads in ((2, 1), (0, 2)):
+        loader = make_loader(ds, batch_size=6, sampler=idx, num_workers=workers)
+        assert ds.camera_threads == threads
+        got = next(iter(loader))
+        for cam in ("main", "wrist"):
+            key = f"observation.images.{cam}"
+            assert np.array_equal(got[key].numpy(), batch[key]), (workers, cam)
 
 
 def test_sampling_and_statistics_span_the_whole_mix(three):

@@ -26,7 +26,9 @@ Steps past an episode's end are zero-motion deltas with the gripper held at its 
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Literal
 
@@ -183,7 +185,11 @@ class UniActDataset(Dataset):
             raise ValueError(f"cameras {sorted(unknown)} not in the dataset; it has {all_cams}")
         entries = self.meta["datasets"]
         embodiments = list(self.meta["embodiments"])
-        self.decoder = VideoFrames(max_open=64, backend="auto")
+        # A decoder per camera, so that the cameras of a batch can decode on threads of their
+        # own (see camera_threads).
+        self.decoders = {c: VideoFrames(max_open=32, backend="auto") for c in self.cameras}
+        self.camera_threads = 1
+        self._pool: tuple[int, ThreadPoolExecutor] | None = None
         parts: dict[str, list[np.ndarray]] = {
             k: [] for k in ("action", "state", "mask", "subtask", "task", "episode", "native")
         }
@@ -243,7 +249,7 @@ class UniActDataset(Dataset):
                     videos = videos or read_episodes(member, info)
                     stamps = fixed_list(table, "timestamp")[:, 0]
                     per_camera[c].append(
-                        _Video(keys.IMAGE_PREFIX + c, videos, episode, stamps, self.decoder)
+                        _Video(keys.IMAGE_PREFIX + c, videos, episode, stamps, self.decoders[c])
                     )
         for c in self.cameras:
             known = {s for s in shapes[c] if s is not None}
@@ -355,9 +361,25 @@ class UniActDataset(Dataset):
         }
         if self.native is not None:
             batch[keys.NATIVE_STATE] = self.native[idx]
-        for cam, images in self.images.items():
-            batch[keys.IMAGE_PREFIX + cam] = images.batch(self.dataset[idx], self.local[idx])
+        d, local = self.dataset[idx], self.local[idx]
+        if self.camera_threads > 1 and len(self.images) > 1:
+            # Decoding and resizing let go of the GIL: the cameras run side by side.
+            pool = self._camera_pool()
+            done = {c: pool.submit(im.batch, d, local) for c, im in self.images.items()}
+            for cam, future in done.items():
+                batch[keys.IMAGE_PREFIX + cam] = future.result()
+        else:
+            for cam, images in self.images.items():
+                batch[keys.IMAGE_PREFIX + cam] = images.batch(d, local)
         return batch
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_pool": None}  # a worker starts its own threads
+
+    def _camera_pool(self) -> ThreadPoolExecutor:
+        if self._pool is None or self._pool[0] != os.getpid():  # threads do not survive a fork
+            self._pool = (os.getpid(), ThreadPoolExecutor(self.camera_threads))
+        return self._pool[1]
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         return _item(self.get_batch([i]))
@@ -526,8 +548,12 @@ def make_loader(
 
     ``sampler`` decides which frames are drawn (see :mod:`abot.data.sampling`; default: each
     frame once, in order). Forked workers are safe: abot_core switches its thread pool off in
-    them.
+    them. Without workers, a :class:`UniActDataset`'s cameras decode on a thread each (up to
+    the CPU count); with workers, each worker decodes on one.
     """
+    if isinstance(dataset, UniActDataset):
+        cams = len(dataset.images)
+        dataset.camera_threads = min(cams, os.cpu_count() or 1) if num_workers == 0 else 1
     return Loader(
         dataset,
         batch_size,

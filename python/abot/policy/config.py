@@ -257,15 +257,18 @@ RECIPES: dict[str, TrainConfig] = {
 }
 
 
-def override(cfg: TrainConfig, pairs: list[str]) -> TrainConfig:
-    """``cfg`` with ``key=value`` pairs applied, each value parsed as its field's type."""
-    kinds = {f.name: f for f in fields(TrainConfig)}
+def override(cfg: Any, pairs: list[str], flag: str = "--set") -> Any:
+    """The dataclass ``cfg`` with ``KEY=VALUE`` pairs (command-line ``flag``) applied, each
+    value parsed as its field's type (tuples as comma lists, booleans as true/false/1/0); the
+    new config checks its values as it is built."""
+    kinds = {f.name: f for f in fields(cfg)}
+    defaults = type(cfg)()
     values: dict[str, Any] = {}
     for pair in pairs:
         key, sep, raw = pair.partition("=")
         if not sep or key not in kinds:
-            raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {sorted(kinds)}")
-        default = getattr(TrainConfig(), key)
+            raise ValueError(f"{flag} {pair!r}: expected KEY=VALUE with KEY one of {sorted(kinds)}")
+        default = getattr(defaults, key)
         kind = str(kinds[key].type)
         try:
             if "tuple" in kind:
@@ -281,7 +284,7 @@ def override(cfg: TrainConfig, pairs: list[str]) -> TrainConfig:
             else:
                 values[key] = raw
         except ValueError:
-            raise ValueError(f"--set {pair!r}: {raw!r} is not a valid {kind}") from None
+            raise ValueError(f"{flag} {pair!r}: {raw!r} is not a valid {kind}") from None
     return replace(cfg, **values)
 
 
