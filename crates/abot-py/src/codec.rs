@@ -35,10 +35,13 @@ fn mask_values(mask: Option<&Bound<'_, PyAny>>) -> PyResult<Option<(Vec<bool>, V
     )))
 }
 
-/// Per-dimension count, mean, std (ddof = 0), min, max and quantiles of a stream of rows,
-/// mergeable across episodes, workers and datasets. Quantiles come from a mergeable 2^16-bin
-/// histogram per dimension: within 3.1e-5 of the dimension's range of numpy.quantile on the
-/// pooled values; everything else is exact.
+/// Per-dimension count, mean, std (population, ddof = 0, as lerobot), min, max and
+/// quantiles of a stream of rows, accumulated in one pass and mergeable across episodes,
+/// workers and datasets.
+///
+/// count, mean, std, min and max pool exactly. Quantiles come from a bounded-memory mergeable
+/// histogram (2^16 bins per dimension, power-of-two widths): each is within 3.1e-5 of the
+/// dimension's range of ``numpy.quantile`` on the pooled values (default "linear" method).
 #[pyclass(module = "abot_core.codec")]
 pub struct NormStats {
     inner: CoreStats,
@@ -54,7 +57,12 @@ impl NormStats {
         })
     }
 
-    /// Adds rows x (N, dim); mask (dim,) or (N, dim), False leaves values out. Returns self.
+    /// Adds rows ``x`` (N, dim); ``mask`` (dim,) or (N, dim), False leaves values out.
+    /// Returns self.
+    ///
+    /// Raises:
+    ///     AbotError: wrong shapes, NaN/inf (naming the first bad row and column), or
+    ///         statistics loaded without their sketch.
     #[pyo3(signature = (x, mask = None))]
     fn update<'py>(
         mut slf: PyRefMut<'py, Self>,
@@ -87,7 +95,7 @@ impl NormStats {
         Ok(slf)
     }
 
-    /// The statistics of self and other pooled (a new object).
+    /// The pooled statistics of self and other (a new object).
     fn merge(&self, other: &Self) -> PyResult<Self> {
         Ok(Self {
             inner: self.inner.merge(&other.inner).map_err(codec_to_py)?,
@@ -106,17 +114,18 @@ impl NormStats {
         self.inner.levels().to_vec()
     }
 
-    /// lerobot's stats.json keys: mean, std, min, max, count, q01, q99, ... as lists per
-    /// dimension. With sketch=True also `abot_sketch`, the state needed to merge later.
+    /// lerobot's ``stats.json`` keys — mean, std, min, max, count, q01, q99 (0.5 → q50,
+    /// 0.999 → q99.9) — as lists of floats per dimension; with ``sketch`` also
+    /// ``abot_sketch``, the state that later merges need.
     #[pyo3(signature = (*, sketch = false))]
     fn to_dict<'py>(&self, py: Python<'py>, sketch: bool) -> PyResult<Bound<'py, PyAny>> {
         let text = self.inner.to_json_string(sketch).map_err(codec_to_py)?;
         py.import("json")?.call_method1("loads", (text,))
     }
 
-    /// Statistics from to_dict()'s layout (or a lerobot stats.json feature entry). Without
-    /// `abot_sketch` the result normalises but cannot be updated or merged. `quantiles`: the
-    /// levels to read, each required (default: every quantile key present).
+    /// Reads :meth:`to_dict`'s layout (or a lerobot feature entry). Without
+    /// ``abot_sketch`` the result normalises but cannot be updated or merged. ``quantiles``:
+    /// the levels to read, each required (default: every quantile key present).
     #[staticmethod]
     #[pyo3(signature = (d, quantiles = None), text_signature = "(d, quantiles=None)")]
     fn from_dict(
@@ -131,14 +140,14 @@ impl NormStats {
         })
     }
 
-    /// Writes to_dict(sketch=sketch) as JSON.
+    /// Writes :meth:`to_dict` as JSON.
     #[pyo3(signature = (path, *, sketch = false))]
     fn save(&self, path: PathBuf, sketch: bool) -> PyResult<()> {
         self.inner.save(&path, sketch).map_err(codec_to_py)
     }
 
-    /// Reads a file written by save() (or a lerobot stats.json feature entry); `quantiles` as
-    /// in from_dict().
+    /// Reads a file written by :meth:`save` (or a lerobot stats.json feature entry);
+    /// ``quantiles`` as in :meth:`from_dict`.
     #[staticmethod]
     #[pyo3(signature = (path, quantiles = None), text_signature = "(path, quantiles=None)")]
     fn load(path: PathBuf, quantiles: Option<Vec<f64>>) -> PyResult<Self> {
@@ -211,8 +220,9 @@ fn norm_common<'py>(
     output(py, out, &join(&lead, &[d]), x.is_f32())
 }
 
-/// Normalised x (..., dim): mode "min_max" ([min, max] -> [-1, 1]), "quantile" ([q01, q99] ->
-/// [-1, 1], clipped if clip) or "mean_std". Zero-range dims map to 0, masked (False) dims to 0.
+/// Normalised ``x`` (..., dim): "min_max" maps [min, max] to [-1, 1], "quantile" maps
+/// [q01, q99] to [-1, 1] (clipped with ``clip``), "mean_std" gives (x - mean) / std.
+/// Dimensions with zero range map to 0, never NaN or inf; masked (False) dimensions stay 0.
 #[pyfunction]
 #[pyo3(signature = (x, stats, mode = "min_max", mask = None, clip = false))]
 fn normalize<'py>(
@@ -226,7 +236,8 @@ fn normalize<'py>(
     norm_common(py, x, stats, mode, mask, clip, false)
 }
 
-/// The inverse of normalize with the same arguments; zero-range dims return their constant.
+/// The inverse of :func:`normalize` with the same arguments: zero-range dimensions return
+/// their constant value, masked dimensions 0.
 #[pyfunction]
 #[pyo3(signature = (x, stats, mode = "min_max", mask = None, clip = false))]
 fn unnormalize<'py>(
@@ -244,8 +255,8 @@ fn arm(name: &str) -> PyResult<Arm> {
     Arm::parse(name).map_err(codec_to_py)
 }
 
-/// One arm's values x (..., 7) in the unified 14-value layout (..., 14) and its mask (14,):
-/// "right" fills 7:14 (where single-arm data goes), "left" 0:7, zeros elsewhere.
+/// One arm's values (..., 7) in the unified layout (..., 14), zeros in the other half, and
+/// the (14,) mask of the dims that carry data.
 #[pyfunction]
 #[pyo3(signature = (x, arm = "right"))]
 fn pad_to_dual<'py>(
@@ -264,7 +275,7 @@ fn pad_to_dual<'py>(
     ))
 }
 
-/// The inverse of pad_to_dual: the given arm's half (..., 7) of x (..., 14).
+/// The inverse of :func:`pad_to_dual`: the arm's half (..., 7) of ``x`` (..., 14).
 #[pyfunction]
 #[pyo3(signature = (x, arm = "right"))]
 fn unpad_from_dual<'py>(
@@ -300,7 +311,36 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     register_spec(m)
 }
 
-/// A source's action and state layout (see abot_core.codec.ActionSpec in the stubs).
+/// What each value of a source's action and state vectors means, validated.
+///
+/// Layout (TOML shown; JSON and dicts take the same keys)::
+///
+///     action_dim = 7
+///     state_dim = 8
+///     ignore = []                      # action indices the unified space drops
+///     [[arms]]                         # one or two
+///     side = "right"                   # single-arm sources: right
+///     action = { type = "delta", frame = "base", position = [0, 3], rotation = [3, 6],
+///                repr = "rotvec", position_scale = 1.0, rotation_scale = 1.0 }
+///     #  or { type = "absolute", position = [...], rotation = [...], repr = "..." }
+///     #  or { type = "joints", indices = [0, 7] }          (targets of the state's chain)
+///     state = { type = "pose", position = [0, 3], rotation = [3, 6], repr = "rotvec" }
+///     #  or { type = "pose", position = [0, 3], fixed_rotation = [rx, ry, rz] }
+///     #  or { type = "joints", indices = [0, 7], urdf = "...", base_link = "...",
+///     #       tip_link = "...", tcp = [x, y, z, roll, pitch, yaw] }
+///     gripper = { action = 6, state = 6, open = -1.0, closed = 1.0 }
+///     #  optional state_open / state_closed where the state's scale differs from the action's
+///
+/// ``position_scale`` is metres and ``rotation_scale`` radians (rotation vectors only) per
+/// action unit, e.g. 0.05 and 0.5 for robosuite's OSC controller.
+///
+/// Slices are ``[start, end)``. A rotation absent from a delta or absolute action means no
+/// rotation is commanded. Every action index must belong to an arm or to ``ignore``.
+///
+/// Raises:
+///     AbotError: overlapping slices, a rotation without ``repr`` (or of the wrong width), a
+///         gripper whose open and closed values coincide, indices beyond the vectors, action
+///         indices nobody describes, unknown fields, unreadable files.
 #[pyclass(frozen, module = "abot_core.codec")]
 pub struct ActionSpec {
     inner: abot_codec::spec::Resolved,
@@ -354,7 +394,7 @@ impl ActionSpec {
         py.import("json")?.call_method1("loads", (self.to_json()?,))
     }
 
-    /// Writes the spec; the format follows the extension (.toml or .json).
+    /// Writes TOML or JSON, after the file's extension.
     fn save(&self, path: PathBuf) -> PyResult<()> {
         let text = match path.extension().and_then(|e| e.to_str()) {
             Some("toml") => self.to_toml()?,
@@ -406,9 +446,10 @@ fn rows(x: &Input<'_>, dim: usize, what: &str) -> PyResult<usize> {
     }
 }
 
-/// Native actions (T, action_dim) and states (T, state_dim) to unified actions (T, 14) —
-/// end-effector-frame step deltas, rotation vectors, gripper in [0 open, 1 closed] — and the
-/// (14,) mask.
+/// Native actions (T, action_dim) and the states (T, state_dim) they were taken in to
+/// unified actions (T, 14) and the (14,) mask: per arm the end-effector-frame step
+/// [dx, dy, dz, rx, ry, rz] from the state's pose to the commanded one, and the gripper in
+/// [0 open, 1 closed]. Joint-space sources go through forward kinematics.
 #[pyfunction]
 fn to_unified<'py>(
     py: Python<'py>,
@@ -432,7 +473,7 @@ fn to_unified<'py>(
     ))
 }
 
-/// Absolute end-effector poses (T, 14) per arm in the base frame: [x, y, z, rx, ry, rz, g].
+/// Absolute end-effector poses (T, 14) per arm in the base frame, [x, y, z, rx, ry, rz, g].
 #[pyfunction]
 fn unified_state<'py>(
     py: Python<'py>,
@@ -448,8 +489,13 @@ fn unified_state<'py>(
     output(py, out, &[n, UNIFIED_DIM], false)
 }
 
-/// Unified actions (T, 14) back to native actions (T, action_dim), given the states (T,
-/// state_dim) the robot was in when each was predicted.
+/// Unified actions (T, 14) back to native actions (T, action_dim), given the states each was
+/// predicted in; ignored indices are 0 and quaternions come out with w >= 0. Joint targets come
+/// from inverse kinematics seeded at the state's joints: exact for 6-joint arms away from
+/// singularities; for redundant arms one solution of the family, the one nearest the state.
+///
+/// Raises:
+///     AbotError: a pose inverse kinematics cannot reach (naming the row).
 #[pyfunction]
 fn from_unified<'py>(
     py: Python<'py>,

@@ -10,13 +10,13 @@ create_exception!(
     abot_core,
     AbotError,
     PyValueError,
-    "Invalid input to an abot_core function (a subclass of ValueError)."
+    "Invalid input to an abot_core function: names the argument and the first bad index."
 );
 create_exception!(
     abot_core,
     UrdfError,
     AbotError,
-    "A URDF that is malformed or lacks the asked-for chain."
+    "A URDF that is malformed or lacks the asked-for chain: names the file and the element."
 );
 
 /// The leading (batch) shape of each array argument, to turn flat item indices into `arg[i, j]`.

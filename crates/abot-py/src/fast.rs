@@ -132,7 +132,7 @@ fn other_token_id(item: &Bound<'_, PyAny>, i: usize, j: usize, strict: bool) -> 
     }
 }
 
-/// The FAST action tokenizer (DCT + byte-level BPE), compatible with the reference processor.
+/// A fitted FAST tokenizer. Immutable; safe to share between threads.
 #[pyclass(frozen, module = "abot_core.fast")]
 pub struct FastTokenizer {
     inner: CoreFast,
@@ -153,7 +153,20 @@ impl FastTokenizer {
 
 #[pymethods]
 impl FastTokenizer {
-    /// Fits `min_token` and the BPE to action chunks (N, T, D) (copies them to float64).
+    /// Fits ``min_token`` and the BPE to action chunks, as the reference's ``fit``.
+    ///
+    /// Args:
+    ///     chunks: (N, T, D) float32 or float64, any strides (copied to float64).
+    ///     scale: factor applied to the DCT coefficients before rounding.
+    ///     vocab_size: BPE vocabulary size (the trained vocabulary may hold one more entry).
+    ///
+    /// Returns:
+    ///     The tokenizer; ``time_horizon`` and ``action_dim`` record T and D.
+    ///
+    /// Raises:
+    ///     AbotError: wrong shape, no chunks, NaN/inf (naming chunk and element), scale not
+    ///         positive, or a coefficient range ``max − min`` above ``vocab_size``.
+    ///     TypeError: an array of a non-float dtype.
     #[staticmethod]
     #[pyo3(signature = (chunks, scale = 10.0, vocab_size = 1024))]
     fn fit(
@@ -180,7 +193,18 @@ impl FastTokenizer {
         Self::new(py, inner)
     }
 
-    /// Token ids of each chunk of `chunks` (N, T, D) or of one chunk (T, D).
+    /// Token ids of each chunk, in parallel without the GIL for large batches.
+    ///
+    /// Args:
+    ///     chunks: (N, T, D) or one chunk (T, D), float32 or float64.
+    ///
+    /// Returns:
+    ///     One list of ids per chunk (one list for a (T, D) input too).
+    ///
+    /// Raises:
+    ///     AbotError: wrong shape, NaN/inf, or coefficients the vocabulary cannot spell (the
+    ///         reference drops their bytes silently; here the chunk is named).
+    ///     TypeError: an array of a non-float dtype.
     fn encode<'py>(
         &self,
         py: Python<'py>,
@@ -197,7 +221,24 @@ impl FastTokenizer {
         PyList::new(py, rows.into_iter().map(row).collect::<PyResult<Vec<_>>>()?)
     }
 
-    /// Actions (N, T, D) float64 from token ids; `strict=False` also returns `valid` (N,).
+    /// Actions from token ids (the inverse DCT of the decoded coefficients).
+    ///
+    /// Args:
+    ///     tokens: one sequence of int ids per chunk (lists, tuples or int arrays).
+    ///     time_horizon: T of every chunk (the tokens do not carry it).
+    ///     action_dim: D of every chunk.
+    ///     strict: raise on the first chunk that does not decode (default); with False,
+    ///         skip unknown ids and invalid bytes, zero-pad or truncate to T·D instead.
+    ///
+    /// Returns:
+    ///     Strict: actions (N, T, D) float64. Relaxed: ``(actions, valid)`` with ``valid``
+    ///     (N,) bool, True exactly where strict decoding succeeds (with the same values).
+    ///
+    /// Raises:
+    ///     AbotError: T or D below 1; strict only: a chunk whose ids are negative or outside
+    ///         the vocabulary, whose bytes are not UTF-8, or that decodes to other than T·D
+    ///         coefficients (the message names the chunk and the fault).
+    ///     TypeError: tokens that are not sequences of ints.
     #[pyo3(signature = (tokens, time_horizon, action_dim, *, strict = true))]
     fn decode<'py>(
         &self,
@@ -232,13 +273,21 @@ impl FastTokenizer {
     }
 
     /// Writes processor_config.json, tokenizer.json, tokenizer_config.json and
-    /// special_tokens_map.json into `directory` (created if missing).
+    /// special_tokens_map.json (the reference's layout) into ``directory``, creating it.
+    ///
+    /// Raises:
+    ///     AbotError: a file that cannot be written (naming it).
     fn save(&self, py: Python<'_>, directory: &Bound<'_, PyAny>) -> PyResult<()> {
         let dir = path_arg("directory", directory)?;
         py.detach(|| self.inner.save(&dir)).map_err(codec_to_py)
     }
 
-    /// Reads a tokenizer saved by `save` or by the reference processor.
+    /// Reads a tokenizer saved by :meth:`save` or by the reference processor; the tokenizer
+    /// files may also sit in ``bpe_tokenizer/`` (the transformers ≥ 5 layout).
+    ///
+    /// Raises:
+    ///     AbotError: a missing, unreadable or corrupt file, a missing or invalid field, or a
+    ///         tokenizer that is not a byte-level BPE; the message names the file.
     #[staticmethod]
     fn load(py: Python<'_>, directory: &Bound<'_, PyAny>) -> PyResult<Self> {
         let dir = path_arg("directory", directory)?;
@@ -258,25 +307,25 @@ impl FastTokenizer {
         self.inner.vocab_size()
     }
 
-    /// The smallest rounded scaled coefficient seen at fit.
+    /// The smallest rounded scaled coefficient seen at fit (character 0 stands for it).
     #[getter]
     fn min_token(&self) -> i64 {
         self.inner.min_token()
     }
 
-    /// T of the chunks seen at fit, or None.
+    /// T of the chunks seen at fit; None for a reference file that did not record it.
     #[getter]
     fn time_horizon(&self) -> Option<usize> {
         self.inner.time_horizon()
     }
 
-    /// D of the chunks seen at fit, or None.
+    /// D of the chunks seen at fit; None for a reference file that did not record it.
     #[getter]
     fn action_dim(&self) -> Option<usize> {
         self.inner.action_dim()
     }
 
-    /// Number of ids the BPE knows.
+    /// Number of ids the BPE knows: valid ids are ``0 .. bpe_vocab_size - 1``.
     #[getter]
     fn bpe_vocab_size(&self) -> usize {
         self.inner.bpe_vocab_size()

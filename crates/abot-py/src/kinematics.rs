@@ -25,12 +25,11 @@ fn same_lead(a: &Input<'_>, la: &[usize], b: &Input<'_>, lb: &[usize]) -> PyResu
     )))
 }
 
-/// End-effector deltas `[Δp, Δrotvec]` (..., T-1, 6) along trajectories of poses
-/// `pos` (..., T, 3) and `rot` (..., T, k) in `repr`.
+/// Deltas (..., T-1, 6) along trajectories of positions ``pos`` (..., T, 3) and rotations
+/// ``rot`` (..., T, k) given in ``repr`` (see :func:`abot_core.rotation.to_rotvec`).
 ///
-/// `frame="ee"`: `Δp = R_tᵀ(p_{t+1} − p_t)`, `ΔR = R_tᵀ R_{t+1}`; `frame="base"`:
-/// `Δp = p_{t+1} − p_t`, `ΔR = R_{t+1} R_tᵀ`. `mode="chunk"` takes every delta relative to the
-/// first pose instead of the previous one.
+/// Raises:
+///     AbotError: mismatched leading shapes, T = 0, NaN/inf, invalid rotations, unknown options.
 #[pyfunction]
 #[pyo3(signature = (pos, rot, *, repr, frame = "ee", mode = "step"))]
 pub fn delta_eef<'py>(
@@ -65,9 +64,9 @@ pub fn delta_eef<'py>(
     )
 }
 
-/// Poses from start poses and deltas: the inverse of `delta_eef` with the same `frame` and
-/// `mode`. `pos0` (..., 3), `rot0` (..., k) in `repr`, `deltas` (..., N, 6); returns positions
-/// (..., N+1, 3) and rotation vectors (..., N+1, 3).
+/// The inverse of :func:`delta_eef`: poses from start poses ``pos0`` (..., 3), ``rot0``
+/// (..., k) and ``deltas`` (..., N, 6). Returns positions (..., N+1, 3) and rotation vectors
+/// (..., N+1, 3), the start pose included.
 #[pyfunction]
 #[pyo3(signature = (pos0, rot0, deltas, *, repr, frame = "ee", mode = "step"))]
 #[allow(clippy::too_many_arguments)]
@@ -107,8 +106,9 @@ pub fn integrate_deltas<'py>(
     Ok((output(py, pos, &shape, f32)?, output(py, rv, &shape, f32)?))
 }
 
-/// Re-expresses step deltas (..., 6) from frame `src` in frame `dst` ("base" or "ee"), given
-/// per delta the orientation `rot` (..., k) of the pose it starts from.
+/// Re-expresses step deltas (..., 6) from frame ``src`` in frame ``dst``, given per delta
+/// the orientation ``rot`` (..., k) of the pose it starts from: base → ee is
+/// (R_tᵀ Δp, R_tᵀ Δr). For sources whose actions are base-frame deltas (OSC arms).
 #[pyfunction]
 #[pyo3(signature = (deltas, rot, *, repr, src = "base", dst = "ee"))]
 pub fn rebase_deltas<'py>(
@@ -143,10 +143,14 @@ pub struct Chain {
 
 #[pymethods]
 impl Chain {
-    /// Builds the chain from `base_link` to `tip_link` of a URDF given as a path or as XML text
-    /// (a string starting with "<"). `tcp=(xyz, rpy)` appends a fixed tool offset after the tip.
-    /// Revolute, continuous (one angle), prismatic and fixed joints; floating or planar joints
-    /// on the path, unconnected links and malformed files raise UrdfError (a ValueError).
+    /// Reads a URDF file (or XML text: a string starting with '<') and builds the chain.
+    ///
+    /// Revolute, continuous (one angle, not cos/sin), prismatic and fixed joints; joint origin
+    /// xyz/rpy and axis. ``tcp=(xyz, rpy)`` adds a fixed tool offset after the tip link.
+    ///
+    /// Raises:
+    ///     UrdfError: unreadable or malformed file (naming file, element and line), unknown or
+    ///         unconnected links, floating/planar/mimic joints on the path.
     #[staticmethod]
     #[pyo3(signature = (path_or_xml, base_link, tip_link, tcp = None))]
     fn from_urdf(
@@ -195,19 +199,19 @@ impl Chain {
         })
     }
 
-    /// Number of movable joints (the length of a joint vector).
+    /// Number of movable joints.
     #[getter]
     fn dof(&self) -> usize {
         self.inner.dof()
     }
 
-    /// Names of the movable joints, base to tip.
+    /// Movable joints, base to tip: the order of a joint vector.
     #[getter]
     fn joint_names(&self) -> Vec<String> {
         self.inner.joint_names.clone()
     }
 
-    /// Joint limits (dof, 2) as [lower, upper]; continuous joints are [-inf, inf].
+    /// (dof, 2) [lower, upper]; continuous joints are [-inf, inf].
     #[getter]
     fn limits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let flat = self
@@ -231,8 +235,11 @@ impl Chain {
         &self.inner.tip_link
     }
 
-    /// Tip poses in the base frame as homogeneous transforms (..., 4, 4) for joint vectors
-    /// q (..., dof). Runs in parallel without the GIL for large batches.
+    /// Tip poses (..., 4, 4) in the base frame for joint vectors ``q`` (..., dof).
+    /// Large batches run on all cores without the GIL.
+    ///
+    /// Raises:
+    ///     AbotError: last dim not dof, NaN/inf (naming the first bad configuration).
     fn fk<'py>(&self, py: Python<'py>, q: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let (q, lead, n) = self.joints(q)?;
         let values = q.values()?;
@@ -240,8 +247,7 @@ impl Chain {
         output(py, out, &join(&lead, &[4, 4]), q.is_f32())
     }
 
-    /// Tip positions (..., 3) and unit quaternions (..., 4) [x, y, z, w] with w >= 0 for joint
-    /// vectors q (..., dof).
+    /// Tip positions (..., 3) and unit quaternions (..., 4) [x, y, z, w], w >= 0.
     fn fk_pos_quat<'py>(
         &self,
         py: Python<'py>,

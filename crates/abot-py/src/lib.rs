@@ -10,13 +10,14 @@ mod rotation;
 
 use pyo3::prelude::*;
 
-/// Switches the batch functions' use of several threads on or off for this process.
+/// Lets batch functions use several threads (rayon, sized by RAYON_NUM_THREADS), or not.
 #[pyfunction]
 fn set_parallelism(enabled: bool) {
     abot_kinematics::parallel::set_parallelism(enabled);
 }
 
-/// Whether batch functions may use several threads (sized by RAYON_NUM_THREADS).
+/// Whether batch functions may use several threads (False in a forked child whose parent
+/// had started the pool).
 #[pyfunction]
 fn get_parallelism() -> bool {
     abot_kinematics::parallel::parallelism()

@@ -58,7 +58,11 @@ fn euler(seq: &str) -> PyResult<Repr> {
     ))
 }
 
-/// Rotation vectors (..., 3) of quaternions (..., 4); normalises, θ ∈ [0, π]. Copies.
+/// Rotation vectors (..., 3) of quaternions (..., 4), scalar last (x, y, z, w) unless
+/// ``scalar_first``. Quaternions are normalised; q and -q give the same result.
+///
+/// Raises:
+///     AbotError: zero-norm, NaN or inf quaternion; last dim not 4.
 #[pyfunction]
 #[pyo3(signature = (q, *, scalar_first = false))]
 pub fn quat_to_rotvec<'py>(
@@ -69,7 +73,7 @@ pub fn quat_to_rotvec<'py>(
     run(py, "q", q, quat(scalar_first), Repr::Rotvec)
 }
 
-/// Unit quaternions (..., 4) of rotation vectors (..., 3), scalar last unless `scalar_first`.
+/// Unit quaternions (..., 4) of rotation vectors (..., 3); w < 0 when |r| > π, as scipy.
 #[pyfunction]
 #[pyo3(signature = (r, *, scalar_first = false))]
 pub fn rotvec_to_quat<'py>(
@@ -80,8 +84,12 @@ pub fn rotvec_to_quat<'py>(
     run(py, "r", r, Repr::Rotvec, quat(scalar_first))
 }
 
-/// Rotation vectors (..., 3) of rotation matrices (..., 3, 3); non-orthonormal matrices are
-/// projected onto the nearest rotation (as scipy 1.17), det <= 0 is an error.
+/// Rotation vectors (..., 3) of matrices (..., 3, 3). A matrix that is not orthonormal
+/// (scipy 1.17's test: |M Mᵀ - I| > 1e-12 + 1e-5·I anywhere) is projected onto the nearest
+/// rotation by SVD first.
+///
+/// Raises:
+///     AbotError: det(m) <= 0, NaN or inf.
 #[pyfunction]
 pub fn matrix_to_rotvec<'py>(
     py: Python<'py>,
@@ -99,8 +107,8 @@ pub fn rotvec_to_matrix<'py>(
     run(py, "r", r, Repr::Rotvec, Repr::Matrix)
 }
 
-/// Rotation vectors (..., 3) of Euler angles (..., 3) in radians; `seq` as scipy
-/// (lower case extrinsic, upper case intrinsic).
+/// Rotation vectors (..., 3) of Euler angles (..., 3) in radians. ``seq`` as scipy: three of
+/// 'xyz' (extrinsic) or 'XYZ' (intrinsic), e.g. 'xyz' (= URDF rpy), 'ZYX', 'zxz'.
 #[pyfunction]
 pub fn euler_to_rotvec<'py>(
     py: Python<'py>,
@@ -110,9 +118,14 @@ pub fn euler_to_rotvec<'py>(
     run(py, "e", e, euler(seq)?, Repr::Rotvec)
 }
 
-/// Euler angles (..., 3) in radians of rotation vectors (..., 3); `seq` as scipy. Exact to
-/// round-off up to gimbal lock; near it the split between first and third angle may differ
-/// from scipy's (which zeroes the third within 1e-7 rad), exactly at it the third angle is 0.
+/// Euler angles (..., 3) in radians: first and third in [-π, π], the second in [0, π]
+/// (symmetric sequences) or [-π/2, π/2].
+///
+/// The decomposition reproduces the rotation to round-off everywhere, gimbal lock included.
+/// Within about 1e-7 rad of gimbal lock only the sum (or difference) of the first and third
+/// angles is well defined, and how it is split is round-off; scipy instead sets the third angle
+/// to 0 there (and warns), losing up to 1e-7 rad of accuracy. Angles can therefore differ from
+/// scipy's near gimbal lock while the rotations agree; exactly at it the third angle is 0.
 #[pyfunction]
 pub fn rotvec_to_euler<'py>(
     py: Python<'py>,
@@ -122,21 +135,24 @@ pub fn rotvec_to_euler<'py>(
     run(py, "r", r, Repr::Rotvec, euler(seq)?)
 }
 
-/// Rotation vectors (..., 3) of 6-D rotations (..., 6) = [R[:, 0], R[:, 1]], orthonormalised by
-/// Gram–Schmidt.
+/// Rotation vectors (..., 3) of 6-D rotations (..., 6) = [R[:, 0], R[:, 1]], made
+/// orthonormal by Gram–Schmidt (so raw network outputs are fine).
+///
+/// Raises:
+///     AbotError: a zero first column, or a second column parallel to it.
 #[pyfunction]
 pub fn rot6d_to_rotvec<'py>(py: Python<'py>, x: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
     run(py, "x", x, Repr::Rot6d, Repr::Rotvec)
 }
 
-/// 6-D rotations (..., 6) = [R[:, 0], R[:, 1]] of rotation vectors (..., 3).
+/// 6-D rotations (..., 6) = [R[:, 0], R[:, 1]] (the first two columns of R).
 #[pyfunction]
 pub fn rotvec_to_rot6d<'py>(py: Python<'py>, r: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
     run(py, "r", r, Repr::Rotvec, Repr::Rot6d)
 }
 
-/// Rotation vectors (..., 3) of rotations given in `repr`: "rotvec", "quat_xyzw", "quat_wxyz",
-/// "matrix" (..., 3, 3), "rot6d" or "euler_<seq>".
+/// Rotation vectors (..., 3) of rotations in ``repr``: 'rotvec', 'quat_xyzw', 'quat_wxyz',
+/// 'matrix' (..., 3, 3), 'rot6d' or 'euler_<seq>' (e.g. 'euler_xyz', 'euler_ZYX').
 #[pyfunction]
 #[pyo3(name = "to_rotvec")]
 pub fn to_rotvec_py<'py>(
@@ -147,7 +163,7 @@ pub fn to_rotvec_py<'py>(
     run(py, "x", x, parse_repr(repr)?, Repr::Rotvec)
 }
 
-/// Rotations in `repr` (see `to_rotvec`) of rotation vectors (..., 3).
+/// Rotations in ``repr`` (see :func:`to_rotvec`) of rotation vectors (..., 3).
 #[pyfunction]
 pub fn from_rotvec<'py>(
     py: Python<'py>,
@@ -157,8 +173,13 @@ pub fn from_rotvec<'py>(
     run(py, "r", r, Repr::Rotvec, parse_repr(repr)?)
 }
 
-/// Rotation vectors along trajectories (..., T, 3) made continuous in time (same rotations,
-/// each row the equivalent vector nearest the row before it). Copies.
+/// Rotation vectors along trajectories ``r`` (..., T, 3) made continuous in time: each row
+/// becomes the equivalent vector (θ + 2πn) r̂ nearest the row before it. The rotations are
+/// unchanged but |r| may leave [0, π] — this removes the flips of the canonical form near
+/// θ = π, where nearby rotations have opposite vectors. Copies.
+///
+/// Raises:
+///     AbotError: a shape that is not (..., T, 3), NaN/inf (naming the first bad row).
 #[pyfunction]
 pub fn rotvec_continuous<'py>(
     py: Python<'py>,
