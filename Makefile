@@ -60,7 +60,10 @@ test-python: $(BUILD)
 
 # The wheel users get, installed into an empty virtual environment (its only dependency, numpy,
 # comes from PyPI): the command must start, and a command whose extra is missing must say so.
-wheel: $(BUILD) ## build the wheel and check it installs and runs in an empty venv
+WHEEL_CHECKED := target/wheel-venv/.checked
+wheel: $(WHEEL_CHECKED) ## build the wheel and check it installs and runs in an empty venv
+
+$(WHEEL_CHECKED): $(BUILD) $(shell find python -name '*.py' -o -name '*.pyi') README.md
 	rm -rf target/wheels target/wheel-venv
 	maturin build --release --quiet --interpreter $(PY) -o target/wheels
 	python3 -m venv target/wheel-venv
@@ -69,6 +72,7 @@ wheel: $(BUILD) ## build the wheel and check it installs and runs in an empty ve
 	target/wheel-venv/bin/python -c "import abot, abot_core; print('abot', abot.__version__)"
 	! target/wheel-venv/bin/abot convert libero:target/none --out target/x 2>target/wheel-err
 	grep -q "pip install 'abot\[data\]'" target/wheel-err
+	touch $@
 
 bench: $(BUILD) ## peer benchmarks (Python) and criterion benches (Rust)
 	$(PY) benches/bench_kinematics.py

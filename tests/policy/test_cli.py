@@ -1,12 +1,12 @@
 """`abot train`, `abot eval` and `abot demo` from the command line."""
 
 import json
-from pathlib import Path
 
 import pytest
 
 from abot.cli import main
 from abot.demo import parse_cameras
+from abot.policy.model import read_policy_file
 
 pytestmark = pytest.mark.slow  # the simulator or whole commands, end to end
 
@@ -125,7 +125,7 @@ def test_state_demo_runs_without_cameras(tmp_path, capsys):
     assert "privileged state" in capsys.readouterr().out
     summary = json.loads((out / "demo_summary.json").read_text())
     assert summary["closed_loop"]["overall"]["episodes"] == 1
-    state = json.loads((Path(summary["checkpoint"]) / "state.json").read_text())
+    state = read_policy_file(summary["checkpoint"])
     assert state["policy"]["native_state"] == 39 and state["policy"]["cameras"] == []
     info = json.loads((out / "data" / "metaworld" / "meta" / "info.json").read_text())
     assert not [k for k in info["features"] if k.startswith("observation.images.")]

@@ -16,6 +16,7 @@ import torch
 from abot.policy.checkpoint import latest_checkpoint
 from abot.policy.config import TrainConfig, override
 from abot.policy.features import EmbeddedFeatures, Fused3D, random_shift, vocabulary
+from abot.policy.model import read_policy_file
 from abot.policy.train import lr_at, train
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -378,7 +379,7 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
 
 def test_a_saved_policy_loads_back_without_the_trainer_files(mw_uniact, tmp_path):
     from abot.policy.inference import TrainedPolicy
-    from abot.policy.model import AMLPolicy, read_policy_file
+    from abot.policy.model import AMLPolicy
 
     ckpt = train(_cfg(mw_uniact, tmp_path / "run", max_steps=3))
     policy = AMLPolicy.from_pretrained(ckpt)  # the EMA weights, in eval mode
@@ -464,7 +465,7 @@ def test_the_mlp_floor_trains_validates_and_serves_like_the_flow_policy(mw_uniac
     assert all(0.0 <= r["clipped_share"] <= 1.0 for r in losses)
     val = [r["validation"] for r in rows if "validation" in r][-1]
     assert 0 < val["overall"]["mae_pos"] < 0.05
-    state = json.loads((ckpt / "state.json").read_text())
+    state = read_policy_file(ckpt)
     assert state["policy"]["head"] == "mlp" and state["policy"]["t_eps"] == 0.1  # recorded
     policy = TrainedPolicy(ckpt)
     obs = {

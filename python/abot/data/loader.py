@@ -50,7 +50,6 @@ from abot.data.lerobot_io import (
 )
 from abot.data.stats import load_stats
 from abot.data.video import VideoFrames
-from abot.keys import DATASET_ID, EMBODIMENT_ID, INSTRUCTION, SUBTASK
 from abot_core.codec import GRIPPER_DIMS, normalize
 
 Mode = Literal["min_max", "quantile", "mean_std"]
@@ -296,8 +295,8 @@ class UniActDataset(Dataset):
         # Held-gripper pad rows: zero motion, the gripper of the episode's last action.
         pad = np.zeros_like(action)
         last = self.stop - 1
-        grip = list(GRIPPER_DIMS)
-        pad[:, grip] = action[last][:, grip]
+        grip = np.array(GRIPPER_DIMS)
+        pad[:, grip] = action[np.ix_(last, grip)]
         self.action = np.zeros(action.shape, dtype=np.float32)
         self.state = np.zeros(state.shape, dtype=np.float32)
         self.pad = np.zeros(action.shape, dtype=np.float32)
@@ -354,10 +353,10 @@ class UniActDataset(Dataset):
             keys.ACTION: actions,
             keys.ACTION_MASK: mask,
             keys.CAMERA_MASK: self.camera_mask[idx],
-            EMBODIMENT_ID: self.embodiment[idx],
-            DATASET_ID: self.dataset[idx],
-            INSTRUCTION: [self.tasks[int(t)] for t in self.task[idx]],
-            SUBTASK: [self.subtasks[int(s)] if s >= 0 else "" for s in self.subtask[idx]],
+            keys.EMBODIMENT_ID: self.embodiment[idx],
+            keys.DATASET_ID: self.dataset[idx],
+            keys.INSTRUCTION: [self.tasks[int(t)] for t in self.task[idx]],
+            keys.SUBTASK: [self.subtasks[int(s)] if s >= 0 else "" for s in self.subtask[idx]],
         }
         if self.native is not None:
             batch[keys.NATIVE_STATE] = self.native[idx]

@@ -72,9 +72,12 @@ class VideoFrames:
         self._tc: OrderedDict[Path, Any] = OrderedDict()
         self._pid = os.getpid()
 
-    def _get(self, path: Path) -> _Open:
+    def _after_fork(self) -> None:
         if self._pid != os.getpid():  # a forked child never shares its parent's decoders
-            self._open, self._pid = OrderedDict(), os.getpid()
+            self._open, self._tc, self._pid = OrderedDict(), OrderedDict(), os.getpid()
+
+    def _get(self, path: Path) -> _Open:
+        self._after_fork()
         entry = self._open.get(path)
         if entry is not None:
             self._open.move_to_end(path)
@@ -102,8 +105,7 @@ class VideoFrames:
     def _frames_tc(self, path: Path, want: np.ndarray) -> list[np.ndarray]:
         from torchcodec.decoders import VideoDecoder
 
-        if self._pid != os.getpid():
-            self._open, self._tc, self._pid = OrderedDict(), OrderedDict(), os.getpid()
+        self._after_fork()
         dec = self._tc.get(path)
         if dec is None:
             try:

@@ -56,14 +56,7 @@ def save_checkpoint(
     )
     if (out / "fast_tokenizer").is_dir():
         shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
-    state = {
-        "step": step,
-        "train": asdict(cfg),
-        "policy": model.cfg.to_dict(),
-        "sampler": loader.state_dict(),
-        "mode": data.ds.mode,
-        "level": data.ds.level,
-    }
+    state = {"step": step, "train": asdict(cfg), "sampler": loader.state_dict()}
     (tmp / "state.json").write_text(json.dumps(state, indent=1))
     os.replace(tmp, final)
     done = sorted((out / CHECKPOINTS).glob("step_???????"))
