@@ -58,8 +58,8 @@ test-rust: $(DEPS)
 test-python: $(BUILD)
 	$(PY) -m pytest -q --durations=15
 
-# The wheel users get, installed into an empty virtual environment (its only dependency, numpy,
-# comes from PyPI): the command must start, and a command whose extra is missing must say so.
+# The wheel users get, installed into an empty virtual environment (its dependencies, numpy and
+# draccus, come from PyPI): the command must start, and a command whose extra is missing must say so.
 WHEEL_CHECKED := target/wheel-venv/.checked
 wheel: $(WHEEL_CHECKED) ## build the wheel and check it installs and runs in an empty venv
 

@@ -42,9 +42,10 @@ def clipped_share(metrics: Path) -> float:
 
 
 def main() -> None:
-    from abot.policy.config import TrainConfig
-    from abot.policy.evaluate import closed_loop, validation_mae
+    from abot.policy.config import DataConfig, LogConfig, OptimConfig, PolicyConfig, TrainConfig
     from abot.policy.train import train
+    from abot.policy.validation import validation_mae
+    from abot.sim.evaluate import closed_loop
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--suite", choices=["metaworld", "aloha"], default="metaworld")
@@ -100,20 +101,11 @@ def main() -> None:
             r = json.loads(line)
             done[_key(r)] = r
     base = TrainConfig(
-        data=args.data,
-        size=args.size,
-        k_draws=2,
-        batch_size=args.batch_size,
-        max_steps=args.train_steps,
-        lr=5e-4,
-        min_lr=2e-5,
-        warmup=50,
-        ema=0.99,
-        val_every=10**9,
-        ckpt_every=args.train_steps,
-        progress=False,
-        log_every=50,
         device=device,
+        policy=PolicyConfig(size=args.size, k_draws=2),
+        data=DataConfig(path=args.data, batch_size=args.batch_size),
+        optim=OptimConfig(max_steps=args.train_steps, lr=5e-4, min_lr=2e-5, warmup=50, ema=0.99),
+        log=LogConfig(val_every=10**9, ckpt_every=args.train_steps, progress=False, log_every=50),
     )
     # Seeds outermost: a run cut short still holds every variant for the seeds it finished.
     # Schedule and t_eps do not apply to the MLP, t_eps only to AML.
@@ -132,15 +124,10 @@ def main() -> None:
         name = pred if pred == "mlp" else f"{pred}_{sch}" + (f"_te{te:g}" if pred == "aml" else "")
         run = out / f"{name}_h{h}_s{seed}"
         head = {"prediction": "aml", "head": "mlp"} if pred == "mlp" else {"prediction": pred}
-        cfg = replace(
-            base,
-            out=str(run),
-            horizon=h,
-            seed=seed,
-            t_eps=te,
-            schedule="beta" if sch == "-" else sch,
-            **head,
+        policy = replace(
+            base.policy, horizon=h, t_eps=te, schedule="beta" if sch == "-" else sch, **head
         )
+        cfg = replace(base, out=str(run), seed=seed, policy=policy)
         ckpt = train(cfg)
         clip = clipped_share(run / "metrics.jsonl")
         for n in todo:

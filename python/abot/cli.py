@@ -19,7 +19,7 @@ def _cleaning(pairs: list[str]) -> CleaningConfig:
     from abot.data.cleaning import CleaningConfig
     from abot.policy.config import override
 
-    cfg: CleaningConfig = override(CleaningConfig(), pairs, "--clean")
+    cfg: CleaningConfig = override(CleaningConfig(), pairs)
     return cfg
 
 
@@ -44,7 +44,7 @@ def _convert(args: argparse.Namespace) -> int:
     convert(
         sources,
         args.out,
-        cleaning=_cleaning(args.clean),
+        cleaning=_cleaning(args.set),
         workers=args.workers,
         reencode=Reencode(args.reencode, args.codec) if args.reencode else None,
         copy_videos=args.copy_videos,
@@ -138,26 +138,18 @@ def _sim_eval(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    import json
-    from dataclasses import replace
-
-    from abot.policy.config import RECIPES, TrainConfig, override
+    from abot.policy.config import load_config, override
     from abot.policy.train import train
 
-    if args.config in RECIPES:
-        cfg = RECIPES[args.config]
-    elif Path(args.config).is_file():
-        cfg = TrainConfig.from_dict(json.loads(Path(args.config).read_text()), args.config)
-    else:
-        raise ValueError(f"--config {args.config!r}: not a recipe {sorted(RECIPES)} or a file")
-    cfg = override(cfg, args.set)
-    cfg = replace(cfg, **{k: v for k, v in (("data", args.data), ("out", args.out)) if v})
+    pairs = [f"data.path={args.data}"] if args.data else []
+    pairs += [f"out={args.out}"] if args.out else []
+    cfg = override(load_config(args.config), [*pairs, *args.set])
     print(train(cfg))
     return 0
 
 
 class _ClosedLoopExtra(TypedDict, total=False):
-    """The keywords of :func:`abot.policy.evaluate.closed_loop` that a caller may add."""
+    """The keywords of :func:`abot.sim.evaluate.closed_loop` that a caller may add."""
 
     time_limit: float
 
@@ -166,7 +158,7 @@ def _closed_loop(
     args: argparse.Namespace, checkpoint: str, **extra: Unpack[_ClosedLoopExtra]
 ) -> None:
     """A trained checkpoint in the simulation harness (`abot eval` and `abot sim eval`)."""
-    from abot.policy.evaluate import closed_loop
+    from abot.sim.evaluate import closed_loop
 
     closed_loop(
         checkpoint,
@@ -184,7 +176,7 @@ def _closed_loop(
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from abot.policy.evaluate import mae_table, validation_mae
+    from abot.policy.validation import mae_table, validation_mae
 
     print("validation MAE (unified units):")
     print(mae_table(validation_mae(args.checkpoint, steps=args.steps)))
@@ -246,7 +238,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a training setting (abot.policy.config.TrainConfig)",
+        help="override a training setting, e.g. policy.head=mlp (abot train --help lists them)",
     )
     fk = sub.add_parser(
         "fk-demo",
@@ -267,7 +259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     tr.add_argument(
         "--config",
         default="default",
-        help="a recipe (default, pretrain, sft, demo) or a JSON file of settings",
+        help="a recipe (default, pretrain, sft, demo) or a run's config.json (JSON or YAML)",
     )
     tr.add_argument("--data", help="the UniACT dataset folder")
     tr.add_argument("--out", help="run folder (resumed if it holds a checkpoint)")
@@ -276,7 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a setting of abot.policy.config.TrainConfig",
+        help="override a setting, e.g. optim.lr=1e-4 or data.cameras=[main,wrist]",
     )
     evp = sub.add_parser("eval", help="validation MAE and closed-loop success of a checkpoint")
     evp.add_argument("checkpoint", help="a checkpoint folder or a training run folder")
@@ -330,11 +322,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--slurm-env", help="shell command run first in each job (default: activate this venv)"
     )
     conv.add_argument(
-        "--clean",
+        "--set",
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a cleaning threshold (see abot.data.cleaning.CleaningConfig)",
+        help="override a cleaning threshold of abot.data.cleaning.CleaningConfig, e.g. "
+        "max_length_z=4",
     )
     rep = sub.add_parser("sampling-report", help="sampling diagnostics of a UniACT mix as PNGs")
     rep.add_argument("dataset", help="a UniACT dataset folder")

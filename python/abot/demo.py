@@ -120,9 +120,9 @@ def run(
     from abot.data.source import parse_source
     from abot.keys import META_SIM
     from abot.policy.config import RECIPES, override
-    from abot.policy.evaluate import closed_loop, mae_table, validation_mae
     from abot.policy.train import train
-    from abot.sim.evaluate import table
+    from abot.policy.validation import mae_table, validation_mae
+    from abot.sim.evaluate import closed_loop, table
     from abot.sim.record import record
 
     out = Path(out)
@@ -193,10 +193,15 @@ def run(
     inputs = "privileged state" if state else "image"
     _stage(f"4. train the small AML policy ({inputs} + proprioception + instruction)")
     t = time.perf_counter()
-    cfg = replace(RECIPES["demo"], data=str(uni), out=str(out / "train"), seed=seed)
+    demo = RECIPES["demo"]
+    cfg = replace(demo, out=str(out / "train"), seed=seed, data=replace(demo.data, path=str(uni)))
     if state:
         # The goal is in the native state: no shortcut to break, and runs before had none.
-        cfg = replace(cfg, cameras=(), native_state=True, state_dropout=0.0)
+        cfg = replace(
+            cfg,
+            data=replace(cfg.data, cameras=(), native_state=True),
+            policy=replace(cfg.policy, state_dropout=0.0),
+        )
     cfg = override(cfg, overrides or [])
     ckpt = train(cfg)
     times["train"] = time.perf_counter() - t

@@ -558,12 +558,14 @@ def test_the_convert_command(tmp_path, libero_root, capsys):
 
     out = tmp_path / "cli"
     args = ["convert", f"libero:{libero_root}", "--out", str(out), "--workers", "1"]
-    assert main([*args, "--clean", "max_length_z=0.5"]) == 0
+    assert main([*args, "--set", "max_length_z=0.5"]) == 0
     printed = capsys.readouterr().out
     assert "libero   dropped  abnormal_length" in printed  # the override took effect
     assert read_info(out / "datasets" / "libero")["total_episodes"] < 6
-    assert main([*args, "--clean", "max_step=1"]) == 2
-    assert "--clean 'max_step=1': expected KEY=VALUE with KEY one of" in capsys.readouterr().err
+    assert main([*args, "--set", "max_step=1"]) == 2
+    assert "--set 'max_step=1': no setting max_step; known: min_english_confidence" in (
+        capsys.readouterr().err
+    )
     assert main(["convert", "nope:/x", "--out", str(tmp_path / "x")]) == 2
     assert main(["convert", "libero:/nonexistent", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err

@@ -113,14 +113,14 @@ def test_a_policy_trains_on_the_mix(three, tmp_path, capsys):
 
     out, _ = three
     sets = [
-        "size=tiny",
-        "batch_size=8",
-        "k_draws=1",
-        "val_frames=16",
-        "progress=false",
-        "max_steps=3",
-        "image_size=32",
-        "workers=2",
+        "policy.size=tiny",
+        "data.batch_size=8",
+        "policy.k_draws=1",
+        "log.val_frames=16",
+        "log.progress=false",
+        "optim.max_steps=3",
+        "data.image_size=32",
+        "data.workers=2",
     ]
     args = ["train", "--data", str(out), "--out", str(tmp_path / "run")]
     args += [x for kv in sets for x in ("--set", kv)]
@@ -129,4 +129,4 @@ def test_a_policy_trains_on_the_mix(three, tmp_path, capsys):
     rows = [json.loads(r) for r in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert rows and all(np.isfinite(r["loss"]) for r in rows if "loss" in r)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["image_size"] == 32
+    assert config["data"]["image_size"] == 32

@@ -12,21 +12,30 @@ pytestmark = pytest.mark.slow  # the simulator or whole commands, end to end
 
 TINY = [
     "--set",
-    "size=tiny",
+    "policy.size=tiny",
     "--set",
-    "batch_size=8",
+    "data.batch_size=8",
     "--set",
-    "k_draws=1",
+    "policy.k_draws=1",
     "--set",
-    "val_frames=16",
+    "log.val_frames=16",
     "--set",
-    "progress=false",
+    "log.progress=false",
 ]
 
 
 def test_train_then_eval(mw_uniact, tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["train", "--data", str(mw_uniact), "--out", str(out), *TINY, "--set", "max_steps=2"]
+    args = [
+        "train",
+        "--data",
+        str(mw_uniact),
+        "--out",
+        str(out),
+        *TINY,
+        "--set",
+        "optim.max_steps=2",
+    ]
     assert main(args) == 0
     assert "step_0000002" in capsys.readouterr().out
     assert main(["eval", str(out), "--steps", "2"]) == 0
@@ -34,7 +43,7 @@ def test_train_then_eval(mw_uniact, tmp_path, capsys):
     assert "dataset raw" in text and "embodiment sawyer_metaworld" in text
     assert main(["train", "--config", "nope", "--data", str(mw_uniact)]) == 2
     assert "not a recipe" in capsys.readouterr().err
-    assert main(["train", "--data", str(mw_uniact), "--set", "lr=quick"]) == 2
+    assert main(["train", "--data", str(mw_uniact), "--set", "optim.lr=quick"]) == 2
     assert main(["eval", str(tmp_path / "none")]) == 2
     assert "no checkpoint" in capsys.readouterr().err
 
@@ -53,9 +62,9 @@ def test_demo_runs_end_to_end_at_toy_scale(tmp_path, capsys):
         "reach-v3",
         *TINY,
         "--set",
-        "max_steps=3",
+        "optim.max_steps=3",
         "--set",
-        "workers=0",
+        "data.workers=0",
     ]
     assert main(args) == 0
     text = capsys.readouterr().out
@@ -117,9 +126,9 @@ def test_state_demo_runs_without_cameras(tmp_path, capsys):
         "reach-v3",
         *TINY,
         "--set",
-        "max_steps=3",
+        "optim.max_steps=3",
         "--set",
-        "workers=0",
+        "data.workers=0",
     ]
     assert main(args) == 0
     assert "privileged state" in capsys.readouterr().out

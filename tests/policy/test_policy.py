@@ -4,17 +4,27 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from abot.data.split import KINDS
 from abot.policy.checkpoint import latest_checkpoint
-from abot.policy.config import TrainConfig, override
+from abot.policy.config import (
+    SPLITS,
+    DataConfig,
+    LogConfig,
+    OptimConfig,
+    PolicyConfig,
+    TrainConfig,
+    _leaves,
+    override,
+)
 from abot.policy.features import EmbeddedFeatures, Fused3D, random_shift, vocabulary
 from abot.policy.model import read_policy_file
 from abot.policy.train import lr_at, train
@@ -220,34 +230,51 @@ def test_fast_head_learns_token_sequences_and_counts_failures():
 
 
 def test_schedule_and_overrides():
-    cfg = TrainConfig(lr=1e-3, min_lr=1e-4, warmup=10, max_steps=110)
+    cfg = OptimConfig(lr=1e-3, min_lr=1e-4, warmup=10, max_steps=110)
     assert lr_at(cfg, 0) == pytest.approx(1e-4) and lr_at(cfg, 9) == pytest.approx(1e-3)
     assert lr_at(cfg, 60) == pytest.approx(5.5e-4) and lr_at(cfg, 110) == pytest.approx(1e-4)
-    c = override(cfg, ["size=tiny", "lr=0.5", "cameras=main,wrist", "state_token=true"])
-    assert (c.size, c.lr, c.cameras, c.state_token) == ("tiny", 0.5, ("main", "wrist"), True)
-    with pytest.raises(ValueError, match="KEY one of"):
-        override(cfg, ["nope=1"])
-    with pytest.raises(ValueError, match="not a valid"):
-        override(cfg, ["lr=fast"])
-
-
-def _cfg(data, out, **kw):
-    base = TrainConfig(
-        data=str(data),
-        out=str(out),
-        size="tiny",
-        batch_size=8,
-        max_steps=6,
-        warmup=2,
-        k_draws=2,
-        log_every=1,
-        val_every=3,
-        val_frames=16,
-        ckpt_every=3,
-        progress=False,
-        ema=0.9,
+    c = override(
+        TrainConfig(),
+        [
+            "policy.size=tiny",
+            "optim.lr=5e-1",
+            "data.cameras=[main,wrist]",
+            "policy.state_token=true",
+        ],
     )
-    return replace(base, **kw)
+    assert (c.policy.size, c.optim.lr, c.data.cameras) == ("tiny", 0.5, ("main", "wrist"))
+    assert c.policy.state_token is True
+    assert override(c, ["data.cameras=null", "out=2024"]).data.cameras is None
+    assert override(c, ["out=2024"]).out == "2024"  # text stays text
+    for pair, why in (
+        ("nope=1", "no setting nope; known: out, seed"),
+        ("policy.nope=1", "no setting policy.nope"),
+        ("policy=tiny", "no setting policy;"),
+        ("x.lr=1", "x is not a section"),
+        ("optim.lr", "expected KEY=VALUE"),
+        ("optim.lr=fast", "optim.lr = 'fast' is not a number"),
+        ("optim.max_steps=3.5", "optim.max_steps = 3.5 is not an integer"),
+        ("seed=true", "seed = True is not an integer"),  # not 1
+        ("data.cameras=main,wrist", "is not a list of text or null"),  # not ('m', 'a', ...)
+        ("data.cameras=None", "is not a list of text or null"),  # not ('N', 'o', 'n', 'e')
+        ("policy.cameras=[main]", "policy.cameras is read from data.cameras"),
+        ("data.val_split=half", "val_split must be KIND:N"),
+        ("policy.t_eps=0", "t_eps must be in (0, 1)"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(why)):
+            override(TrainConfig(), [pair])
+    assert SPLITS == KINDS
+
+
+def _cfg(data, out, *pairs):
+    base = TrainConfig(
+        out=str(out),
+        policy=PolicyConfig(size="tiny", k_draws=2),
+        data=DataConfig(path=str(data), batch_size=8),
+        optim=OptimConfig(max_steps=6, warmup=2, ema=0.9),
+        log=LogConfig(log_every=1, val_every=3, val_frames=16, ckpt_every=3, progress=False),
+    )
+    return override(base, list(pairs))
 
 
 def _weights(ckpt, name="model"):
@@ -259,7 +286,7 @@ def _weights(ckpt, name="model"):
 def test_the_ema_follows_the_live_weights(mw_uniact, tmp_path):
     # With a decay near 0 the average is the last step's weights; an average that had lost
     # track of them would still hold the initial ones.
-    ckpt = train(_cfg(mw_uniact, tmp_path / "ema", max_steps=3, ema=1e-6))
+    ckpt = train(_cfg(mw_uniact, tmp_path / "ema", "optim.max_steps=3", "optim.ema=1e-6"))
     live, ema = _weights(ckpt), _weights(ckpt, "ema")
     moved = [k for k in live if not torch.equal(live[k], ema[k])]
     assert all(torch.allclose(live[k], ema[k], atol=1e-5) for k in live)
@@ -268,10 +295,10 @@ def test_the_ema_follows_the_live_weights(mw_uniact, tmp_path):
 
 @pytest.mark.parametrize("workers", [0, 1])
 def test_resumed_training_ends_with_the_same_weights(mw_uniact, tmp_path, workers):
-    full = train(_cfg(mw_uniact, tmp_path / "full", workers=workers))
+    full = train(_cfg(mw_uniact, tmp_path / "full", f"data.workers={workers}"))
     # Stop after the step-3 checkpoint, then resume to step 6.
-    train(_cfg(mw_uniact, tmp_path / "cut", workers=workers, max_steps=3))
-    resumed = train(_cfg(mw_uniact, tmp_path / "cut", workers=workers))
+    train(_cfg(mw_uniact, tmp_path / "cut", f"data.workers={workers}", "optim.max_steps=3"))
+    resumed = train(_cfg(mw_uniact, tmp_path / "cut", f"data.workers={workers}"))
     a, b = _weights(full), _weights(resumed)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     a, b = _weights(full, "ema"), _weights(resumed, "ema")
@@ -285,7 +312,15 @@ def test_resumed_training_ends_with_the_same_weights(mw_uniact, tmp_path, worker
 
 
 def test_fast_and_flow_heads_train_together(mw_uniact, tmp_path):
-    ckpt = train(_cfg(mw_uniact, tmp_path / "both", head="both", max_steps=3, fast_vocab=256))
+    ckpt = train(
+        _cfg(
+            mw_uniact,
+            tmp_path / "both",
+            "policy.head=both",
+            "optim.max_steps=3",
+            "policy.fast_vocab=256",
+        )
+    )
     rows = [json.loads(x) for x in (tmp_path / "both" / "metrics.jsonl").read_text().splitlines()]
     assert all("fast" in r and "flow" in r for r in rows if "loss" in r)
     fast = [r["validation_fast"] for r in rows if "validation_fast" in r][-1]
@@ -301,7 +336,13 @@ def test_fast_validation_counts_the_chunks_that_do_not_decode(mw_uniact, tmp_pat
     from abot.policy.validation import validate_fast
     from abot_core.fast import FastTokenizer
 
-    cfg = _cfg(mw_uniact, tmp_path / "fast", head="fast", max_steps=1, fast_vocab=256)
+    cfg = _cfg(
+        mw_uniact,
+        tmp_path / "fast",
+        "policy.head=fast",
+        "optim.max_steps=1",
+        "policy.fast_vocab=256",
+    )
     train(cfg)
     tok = FastTokenizer.load(tmp_path / "fast" / "fast_tokenizer")
     data = Data(cfg, 0, 1)
@@ -318,18 +359,18 @@ def test_fast_validation_counts_the_chunks_that_do_not_decode(mw_uniact, tmp_pat
 
 
 def test_sft_starts_from_a_checkpoint(mw_uniact, tmp_path):
-    first = train(_cfg(mw_uniact, tmp_path / "pre", max_steps=3, ema=0.0))
+    first = train(_cfg(mw_uniact, tmp_path / "pre", "optim.max_steps=3", "optim.ema=0"))
     sft = _cfg(
         mw_uniact,
         tmp_path / "sft",
-        max_steps=1,
-        lr=0.0,
-        min_lr=0.0,
-        warmup=1,
-        init=str(first),
-        dropout=0.1,
-        action_noise=0.05,
-        ema=0.0,
+        "optim.max_steps=1",
+        "optim.lr=0",
+        "optim.min_lr=0",
+        "optim.warmup=1",
+        f"init={first}",
+        "policy.dropout=0.1",
+        "optim.action_noise=0.05",
+        "optim.ema=0",
     )
     after = train(sft)
     a, b = _weights(first), _weights(after)
@@ -343,9 +384,10 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     script.write_text(
         "import sys, torch\n"
         "from safetensors.torch import save_file\n"
-        "from abot.policy.config import TrainConfig\nfrom abot.policy.train import run\n"
-        f"cfg = TrainConfig(data={str(mw_uniact)!r}, out={str(out)!r}, size='tiny', "
-        "batch_size=4, max_steps=3, k_draws=1, val_every=100, ckpt_every=100, progress=False)\n"
+        "from abot.policy.config import TrainConfig, override\nfrom abot.policy.train import run\n"
+        f"cfg = override(TrainConfig(), ['data.path={mw_uniact}', 'out={out}', "
+        "'policy.size=tiny', 'data.batch_size=4', 'optim.max_steps=3', 'policy.k_draws=1', "
+        "'log.val_every=100', 'log.ckpt_every=100', 'log.progress=false'])\n"
         "ckpt, model = run(cfg)\n"
         "rank = torch.distributed.get_rank()\n"
         "save_file({k: v.contiguous() for k, v in model.state_dict().items()},"
@@ -381,7 +423,7 @@ def test_a_saved_policy_loads_back_without_the_trainer_files(mw_uniact, tmp_path
     from abot.policy.inference import TrainedPolicy
     from abot.policy.model import AMLPolicy
 
-    ckpt = train(_cfg(mw_uniact, tmp_path / "run", max_steps=3))
+    ckpt = train(_cfg(mw_uniact, tmp_path / "run", "optim.max_steps=3"))
     policy = AMLPolicy.from_pretrained(ckpt)  # the EMA weights, in eval mode
     ema = _weights(ckpt, "ema")
     assert not policy.training and policy.state_dict().keys() == ema.keys()
@@ -410,11 +452,12 @@ def test_a_saved_policy_loads_back_without_the_trainer_files(mw_uniact, tmp_path
 @pytest.mark.slow
 def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, tmp_path):
     from abot.data.loader import UniActDataset
-    from abot.policy.evaluate import closed_loop, validation_mae
     from abot.policy.inference import TrainedPolicy
+    from abot.policy.validation import validation_mae
+    from abot.sim.evaluate import closed_loop
     from abot_core.codec import to_unified
 
-    ckpt = train(_cfg(mw_uniact, tmp_path / "run", max_steps=3))
+    ckpt = train(_cfg(mw_uniact, tmp_path / "run", "optim.max_steps=3"))
     policy = TrainedPolicy(ckpt, steps=2, execute=4)
     assert policy.sim_cameras == ("corner",) and policy.cfg.image_size == 32
     state = np.zeros(39)
@@ -457,7 +500,9 @@ def test_trained_policy_predicts_native_actions_and_runs_closed_loop(mw_uniact, 
 def test_the_mlp_floor_trains_validates_and_serves_like_the_flow_policy(mw_uniact, tmp_path):
     from abot.policy.inference import TrainedPolicy
 
-    cfg = override(_cfg(mw_uniact, tmp_path / "mlp", max_steps=3), ["head=mlp", "t_eps=0.1"])
+    cfg = _cfg(
+        mw_uniact, tmp_path / "mlp", "optim.max_steps=3", "policy.head=mlp", "policy.t_eps=0.1"
+    )
     ckpt = train(cfg)
     rows = [json.loads(x) for x in (tmp_path / "mlp" / "metrics.jsonl").read_text().splitlines()]
     losses = [r for r in rows if "loss" in r]
@@ -514,20 +559,31 @@ def test_state_dropout_hides_proprioception_from_the_action_expert():
 
 
 def test_a_saved_config_loads_back_unchanged(tmp_path):
-    from dataclasses import asdict, fields
+    from abot.policy.config import RECIPES, from_dict, load_config, settings_help, to_dict
 
-    from abot.policy.config import RECIPES, settings_help
-
-    for cfg in (TrainConfig(), *RECIPES.values(), TrainConfig(cameras=("main",), data="d")):
-        saved = json.loads(json.dumps(asdict(cfg)))  # as train() writes config.json
-        assert TrainConfig.from_dict(saved) == cfg
-    assert TrainConfig.from_dict({"cameras": None}).cameras is None  # not ('None',)
-    with pytest.raises(ValueError, match=r"config: unknown settings \['bogus'\]"):
-        TrainConfig.from_dict({"bogus": 1})
-    with pytest.raises(ValueError, match="max_steps = '3' is not a int"):
-        TrainConfig.from_dict({"max_steps": "3"})
+    picked = TrainConfig(data=DataConfig(path="d", cameras=("main",)))
+    for cfg in (TrainConfig(), *RECIPES.values(), picked):
+        saved = json.loads(json.dumps(to_dict(cfg)))  # as train() writes config.json
+        assert from_dict(TrainConfig, saved) == cfg
+        path = tmp_path / "config.json"
+        path.write_text(json.dumps(saved))
+        assert load_config(str(path)) == cfg
+    assert to_dict(TrainConfig())["data"]["cameras"] is None
+    assert from_dict(TrainConfig, {"data": {"cameras": None}}).data.cameras is None
+    (tmp_path / "part.yaml").write_text("optim:\n  lr: 1.0e-4\npolicy: {size: tiny}\n")
+    part = load_config(str(tmp_path / "part.yaml"))
+    assert (part.optim.lr, part.policy.size, part.data) == (1e-4, "tiny", DataConfig())
+    with pytest.raises(ValueError, match="config: no setting bogus"):
+        from_dict(TrainConfig, {"bogus": 1})
+    with pytest.raises(ValueError, match="config: optim.max_steps = '3' is not an integer"):
+        from_dict(TrainConfig, {"optim": {"max_steps": "3"}})
+    with pytest.raises(ValueError, match="config: optim must be a mapping"):
+        from_dict(TrainConfig, {"optim": 3})
     text = settings_help()
-    assert all(f"  {f.name} " in text for f in fields(TrainConfig))
+    assert "  optim.lr               0.0003\n" in text
+    assert "  policy.cameras         ()  (read from the data)" in text
+    leaves = _leaves(TrainConfig)
+    assert len(leaves) > 50 and all(f"\n  {name} " in text for name, _ in leaves)
 
 
 def test_bad_settings_are_refused_before_any_data_is_read(tmp_path, capsys):
@@ -535,16 +591,18 @@ def test_bad_settings_are_refused_before_any_data_is_read(tmp_path, capsys):
 
     missing = str(tmp_path / "no-such-dataset")
     for pair, why in (
-        ("prediction=bogus", "prediction must be one of"),
-        ("norm=zscore", "norm must be one of"),
-        ("batch_size=0", "batch_size must be >= 1"),
-        ("ema=1.5", "ema must be in [0, 1)"),
+        ("policy.prediction=bogus", "prediction must be one of"),
+        ("data.norm=zscore", "norm must be one of"),
+        ("data.batch_size=0", "batch_size must be >= 1"),
+        ("optim.ema=1.5", "ema must be in [0, 1)"),
     ):
         assert main(["train", "--data", missing, "--set", pair]) == 2
         err = capsys.readouterr().err
         assert why in err and "no-such-dataset" not in err, err
     # A run's own config.json, cameras=None included, is accepted back by --config.
     path = tmp_path / "config.json"
-    path.write_text(json.dumps({"cameras": None, "data": missing, "max_steps": 1}))
+    path.write_text(
+        json.dumps({"data": {"cameras": None, "path": missing}, "optim": {"max_steps": 1}})
+    )
     assert main(["train", "--config", str(path)]) == 2
     assert "no-such-dataset" in capsys.readouterr().err  # it got as far as the data

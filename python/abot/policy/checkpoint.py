@@ -7,13 +7,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from abot.policy.config import TrainConfig
+from abot.policy.config import TrainConfig, to_dict
 from abot.policy.data import Data
 from abot.policy.model import POLICY_FILE, AMLPolicy
 
@@ -45,7 +44,7 @@ def save_checkpoint(
     final = out / CHECKPOINTS / f"step_{step:07d}"
     tmp = final.with_name(final.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
-    model.save_pretrained(tmp, cfg.data, (data.ds.mode, data.ds.level), ema)
+    model.save_pretrained(tmp, cfg.data.path, (data.ds.mode, data.ds.level), ema)
     torch.save(
         {
             "optimizer": opt.state_dict(),
@@ -56,7 +55,7 @@ def save_checkpoint(
     )
     if (out / "fast_tokenizer").is_dir():
         shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
-    state = {"step": step, "train": asdict(cfg), "sampler": loader.state_dict()}
+    state = {"step": step, "train": to_dict(cfg), "sampler": loader.state_dict()}
     (tmp / "state.json").write_text(json.dumps(state, indent=1))
     os.replace(tmp, final)
     done = sorted((out / CHECKPOINTS).glob("step_???????"))

@@ -1,16 +1,25 @@
 """The settings of a policy and of a training run, and the named recipes (no torch here, so
 that the command line and a config check are quick).
 
-:class:`PolicyConfig` fixes the network's shape and objective; :class:`TrainConfig` holds it
-and every data, optimisation and bookkeeping setting of a run. Both check every value when
-built, before any data is read; a run's saved ``config.json`` loads back with
-:meth:`TrainConfig.from_dict`.
+A :class:`TrainConfig` nests one section per concern — :class:`PolicyConfig` (the network and
+its objective), :class:`DataConfig`, :class:`OptimConfig`, :class:`LogConfig` — and every
+section checks its values when built, before any data is read. Configs are (de)serialised with
+draccus, so a run's saved ``config.json`` loads back unchanged (:func:`from_dict`), and every
+command takes overrides one way: ``--set section.key=value``, the value written in YAML
+(``policy.size=tiny``, ``optim.lr=1e-4``, ``data.cameras=[main,wrist]``,
+``data.cameras=null``).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
-from typing import Any
+import dataclasses
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass
+from types import NoneType, UnionType
+from typing import Any, TypeVar
+
+import draccus
+from draccus.cfgparsing import parse_string
 
 SIZES = ("tiny", "small", "base")  # abot.policy.dit.CONFIGS
 PREDICTIONS = ("aml", "v_pred", "a_pred")
@@ -21,6 +30,17 @@ HEADS = ("flow", "fast", "both", "mlp")
 STRATEGIES = ("frame", "trajectory", "task", "embodiment", "multilevel")
 INNER = ("task", "embodiment", "trajectory")
 NORMS = ("min_max", "quantile", "mean_std")
+SPLITS = ("random", "per_task", "per_embodiment")  # abot.data.split.KINDS
+
+# PolicyConfig fields the trainer reads from the dataset (and the fitted FAST tokenizer); a
+# training config leaves them at their defaults and chooses with the data section instead.
+FROM_DATA = {
+    "cameras": "data.cameras",
+    "vocabulary": "the dataset's instructions",
+    "image_size": "data.image_size",
+    "native_state": "data.native_state",
+    "fast_len": "the fitted FAST tokenizer",
+}
 
 
 @dataclass(frozen=True)
@@ -30,10 +50,13 @@ class PolicyConfig:
     size: str = "small"
     horizon: int = 16
     prediction: str = "aml"
-    schedule: str = "logit_normal"  # the trainer's default (train.py says why)
+    # Logit-normal times, not the released Beta(1.5, 1): in the recipe ablation (docs/results.md)
+    # Beta clipped 99 % of AML's steps and left it last; logit-normal gained AML 17 points
+    # closed-loop on each of three seeds and cut its position error from 4.4 to 2.5 mm/step.
+    schedule: str = "logit_normal"
     k_draws: int = 4
-    t_eps: float = 0.05
-    steps: int = 4  # Euler steps at inference
+    t_eps: float = 0.05  # AML's clamp of 1 - tau in the loss's denominator
+    steps: int = 4  # Euler steps for validation and inference
     head: str = "flow"  # "flow", "fast", "both" or "mlp"
     features: str = "embedded"  # or "vlm:<local folder>"
     vlm_layer: str = "last"  # VLM features: "last", "intermediate" or "all"
@@ -42,31 +65,25 @@ class PolicyConfig:
     # the encoder maps a batch to (B, L3, width) tokens (VGGT when a user has it).
     encoder3d: str = ""
     fusion: str = "cross_attn"  # "cross_attn", "concat" or "qformer"
-    cameras: tuple[str, ...] = ()
-    vocabulary: tuple[str, ...] = ()
     state_token: bool = False
-    native_state: int = 0  # width of observation.native_state given as a token (0 off)
-    image_size: int = 0  # (square) training images; others are resized at inference
-    shift: int = 0  # random-shift augmentation in pixels; off: docs/results.md, "shift"
+    shift: int = 0  # random-shift augmentation in pixels; 4 px lost to 0 (docs/results.md)
     dropout: float = 0.0
     # Share of training samples whose proprioception the action expert does not see (a learned
     # stand-in instead); 1 drops it at inference too. From a fixed start, the hand's position
     # along an expert's path gives away where it is heading, and an image policy that learns
     # that shortcut never looks for its goal (docs/results.md, "proprioception").
     state_dropout: float = 0.0
-    fast_vocab: int = 0  # FAST tokenizer vocabulary (set by the trainer)
+    fast_scale: float = 10.0  # FAST quantisation scale
+    fast_vocab: int = 1024  # FAST vocabulary (the trainer sets the fitted tokenizer's)
+    # From the data (FROM_DATA):
+    cameras: tuple[str, ...] = ()
+    vocabulary: tuple[str, ...] = ()
+    image_size: int = 0  # (square) training images; others are resized at inference
+    native_state: int = 0  # width of observation.native_state given as a token (0 off)
     fast_len: int = 0  # longest FAST sequence the token head decodes
 
     def __post_init__(self) -> None:
-        if self.size not in SIZES:
-            raise ValueError(f"size must be one of {SIZES}, got {self.size!r}")
-        if self.prediction not in PREDICTIONS or self.schedule not in SCHEDULES:
-            raise ValueError(
-                f"prediction must be one of {PREDICTIONS} and schedule one of {SCHEDULES}, got "
-                f"{self.prediction!r}, {self.schedule!r}"
-            )
-        if self.head not in HEADS:
-            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        _one_of(self, size=SIZES, prediction=PREDICTIONS, schedule=SCHEDULES, head=HEADS)
         if not 0.0 <= self.state_dropout <= 1.0:
             raise ValueError(f"state_dropout must be in [0, 1], got {self.state_dropout}")
         if self.state_dropout and self.state_token:
@@ -74,8 +91,9 @@ class PolicyConfig:
                 "state_dropout hides the state from the action expert only; "
                 "with state_token the features would still show it"
             )
-        if self.horizon < 1 or self.steps < 1:
-            raise ValueError(f"horizon and steps must be >= 1, got {self.horizon}, {self.steps}")
+        _at_least(self, 1, "horizon", "steps", "k_draws")
+        if not 0.0 < self.t_eps < 1.0:
+            raise ValueError(f"t_eps must be in (0, 1), got {self.t_eps}")
         if not (self.features == "embedded" or self.features.startswith("vlm:")):
             raise ValueError(f"features must be 'embedded' or 'vlm:FOLDER', got {self.features!r}")
         if self.native_state and self.features != "embedded":
@@ -84,59 +102,37 @@ class PolicyConfig:
                 f"{self.features!r}"
             )
 
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @staticmethod
-    def from_dict(d: dict[str, Any]) -> PolicyConfig:
-        d = dict(d)
-        for k in ("cameras", "vocabulary"):
-            d[k] = tuple(d.get(k, ()))
-        return PolicyConfig(**d)
-
 
 @dataclass(frozen=True)
-class TrainConfig:
-    """Settings of one training run (every field can be overridden as ``--set key=value``)."""
+class DataConfig:
+    """The dataset, what the loader gives the policy, and how frames are drawn."""
 
-    data: str = ""
-    out: str = "runs/train"
-    seed: int = 0
-    # policy
-    size: str = "small"
-    horizon: int = 16
-    prediction: str = "aml"
-    # Logit-normal times, not the released Beta(1.5, 1): in the recipe ablation (docs/results.md)
-    # Beta clipped 99 % of AML's steps and left it last; logit-normal gained AML 17 points
-    # closed-loop on each of three seeds (v-pred 19 on seeds 0 and 1) and cut AML's position error
-    # from 4.4 to 2.5 mm/step.
-    schedule: str = "logit_normal"
-    k_draws: int = 4
-    t_eps: float = 0.05  # AML's clamp of 1 - tau in the loss's denominator
-    steps: int = 4  # Euler steps for validation and inference
-    head: str = "flow"
-    features: str = "embedded"
+    path: str = ""  # the UniACT dataset folder
     cameras: tuple[str, ...] | None = None  # default: all of the dataset's
     image_size: int = 0  # square size the loader resizes every camera to (0: as stored)
-    state_token: bool = False
     native_state: bool = False  # a token of the source's own (privileged) state vector
-    vlm_layer: str = "last"
-    action_queries: int = 0
-    encoder3d: str = ""  # "package.module:function" -> (3D encoder, token width)
-    fusion: str = "cross_attn"
-    shift: int = 0  # random-shift augmentation; 4 px lost to 0 on both seeds (docs/results.md)
-    dropout: float = 0.0
-    state_dropout: float = 0.0  # share of samples trained without proprioception (1: never)
-    fast_scale: float = 10.0
-    fast_vocab: int = 1024
-    # data
     sampling: str = "multilevel"
     inner: str = "task"
     norm: str = "min_max"
-    val_split: str = "per_task:1"  # SplitRule kind:n for every dataset
+    val_split: str = "per_task:1"  # SplitRule KIND:N for every dataset
     batch_size: int = 64
     workers: int = 0
-    # optimisation
+
+    def __post_init__(self) -> None:
+        _one_of(self, norm=NORMS, sampling=STRATEGIES, inner=INNER)
+        _at_least(self, 1, "batch_size")
+        _at_least(self, 0, "workers", "image_size")
+        kind, _, n = self.val_split.partition(":")
+        if kind not in SPLITS or not n.isdigit():
+            raise ValueError(
+                f"val_split must be KIND:N with KIND one of {SPLITS}, got {self.val_split!r}"
+            )
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with linear warm-up and cosine decay, gradient clipping and an optional EMA."""
+
     max_steps: int = 2000
     lr: float = 3e-4
     min_lr: float = 3e-5
@@ -145,150 +141,230 @@ class TrainConfig:
     clip: float = 1.0
     ema: float = 0.0  # decay; 0 off
     action_noise: float = 0.0  # std of noise added to the normalised target chunk (SFT)
-    init: str = ""  # checkpoint whose weights start the run (stage 2)
-    # bookkeeping
+
+    def __post_init__(self) -> None:
+        _at_least(self, 1, "max_steps")
+        _at_least(self, 0, "warmup", "lr", "min_lr", "weight_decay", "action_noise")
+        if self.clip <= 0:
+            raise ValueError(f"clip must be > 0, got {self.clip}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema must be in [0, 1), got {self.ema}")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """Metrics, validation and checkpoints."""
+
     log_every: int = 20
     val_every: int = 500
     val_frames: int = 256
     ckpt_every: int = 500
-    keep: int = 2
-    device: str = "auto"
+    keep: int = 2  # checkpoints kept
     progress: bool = True
 
     def __post_init__(self) -> None:
-        # Every value is checked here, before any data is read: the policy's own checks on a
-        # config built without data, then the trainer's.
-        self.policy_config((), (), 0)
-        for name, value, allowed in (
-            ("norm", self.norm, NORMS),
-            ("sampling", self.sampling, STRATEGIES),
-            ("inner", self.inner, INNER),
-        ):
-            if value not in allowed:
-                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
-        for name in ("batch_size", "max_steps", "log_every", "val_every", "ckpt_every", "keep"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.workers < 0 or self.warmup < 0 or self.val_frames < 0:
-            raise ValueError("workers, warmup and val_frames must be >= 0")
-        if not 0.0 <= self.ema < 1.0:
-            raise ValueError(f"ema must be in [0, 1), got {self.ema}")
-
-    @classmethod
-    def from_dict(cls, values: dict[str, Any], origin: str = "config") -> TrainConfig:
-        """The config a run saved (``config.json``, a checkpoint's ``state.json``): JSON
-        values as written (lists become tuples, null stays None); unknown keys are refused."""
-        known = {f.name for f in fields(cls)}
-        bad = sorted(set(values) - known)
-        if bad:
-            raise ValueError(f"{origin}: unknown settings {bad}; known: {sorted(known)}")
-        typed: dict[str, Any] = {}
-        for key, value in values.items():
-            value = tuple(value) if isinstance(value, list) else value
-            kind = type(getattr(_DEFAULTS, key))
-            ok = (
-                (key == "cameras" and (value is None or isinstance(value, tuple)))
-                or (kind is float and type(value) in (int, float))
-                or type(value) is kind
-            )
-            if not ok:
-                raise ValueError(f"{origin}: {key} = {value!r} is not a {kind.__name__}")
-            typed[key] = value
-        return cls(**typed)
-
-    def policy_config(
-        self,
-        cameras: tuple[str, ...],
-        vocabulary: tuple[str, ...],
-        image_size: int,
-        native_dim: int = 0,
-    ) -> PolicyConfig:
-        return PolicyConfig(
-            image_size=image_size,
-            native_state=native_dim,
-            size=self.size,
-            horizon=self.horizon,
-            prediction=self.prediction,
-            schedule=self.schedule,
-            k_draws=self.k_draws,
-            t_eps=self.t_eps,
-            steps=self.steps,
-            head=self.head,
-            features=self.features,
-            cameras=cameras,
-            vocabulary=vocabulary,
-            state_token=self.state_token,
-            shift=self.shift,
-            dropout=self.dropout,
-            state_dropout=self.state_dropout,
-            vlm_layer=self.vlm_layer,
-            action_queries=self.action_queries,
-            encoder3d=self.encoder3d,
-            fusion=self.fusion,
-        )
+        _at_least(self, 1, "log_every", "val_every", "ckpt_every", "keep")
+        _at_least(self, 0, "val_frames")
 
 
-_DEFAULTS = TrainConfig()
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run."""
+
+    out: str = "runs/train"
+    seed: int = 0
+    device: str = "auto"
+    init: str = ""  # checkpoint whose weights start the run (stage 2)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    log: LogConfig = field(default_factory=LogConfig)
+
+    def __post_init__(self) -> None:
+        blank = PolicyConfig()
+        for name, source in FROM_DATA.items():
+            if getattr(self.policy, name) != getattr(blank, name):
+                raise ValueError(f"policy.{name} is read from {source}; leave it unset")
+
+
+def _one_of(cfg: Any, **allowed: tuple[str, ...]) -> None:
+    for name, choices in allowed.items():
+        if getattr(cfg, name) not in choices:
+            raise ValueError(f"{name} must be one of {choices}, got {getattr(cfg, name)!r}")
+
+
+def _at_least(cfg: Any, low: float, *names: str) -> None:
+    for name in names:
+        if getattr(cfg, name) < low:
+            raise ValueError(f"{name} must be >= {low}, got {getattr(cfg, name)}")
+
 
 RECIPES: dict[str, TrainConfig] = {
     "default": TrainConfig(),
-    "pretrain": TrainConfig(head="both", lr=3e-4, max_steps=20_000, ema=0.999),
+    "pretrain": TrainConfig(
+        policy=PolicyConfig(head="both"), optim=OptimConfig(max_steps=20_000, ema=0.999)
+    ),
     "sft": TrainConfig(
-        lr=5e-5, min_lr=5e-6, warmup=50, dropout=0.1, action_noise=0.02, max_steps=5_000, ema=0.999
+        policy=PolicyConfig(dropout=0.1),
+        optim=OptimConfig(
+            lr=5e-5, min_lr=5e-6, warmup=50, action_noise=0.02, max_steps=5_000, ema=0.999
+        ),
     ),
     # make demo: the small policy from two cameras, proprioception and the instruction; two
     # noise draws per sample (not 4) to fit about 20 minutes on 2 CPU cores; half the samples
     # without proprioception, so that the policy looks for its goal (docs/results.md).
     "demo": TrainConfig(
-        size="small",
-        state_dropout=0.5,
-        k_draws=2,
-        log_every=50,
-        batch_size=64,
-        max_steps=3000,
-        lr=5e-4,
-        min_lr=2e-5,
-        warmup=200,
-        ema=0.995,
-        val_every=1000,
-        ckpt_every=500,
-        workers=1,
+        policy=PolicyConfig(size="small", state_dropout=0.5, k_draws=2),
+        data=DataConfig(batch_size=64, workers=1),
+        optim=OptimConfig(max_steps=3000, lr=5e-4, min_lr=2e-5, warmup=200, ema=0.995),
+        log=LogConfig(log_every=50, val_every=1000, ckpt_every=500),
     ),
 }
 
+C = TypeVar("C")
 
-def override(cfg: Any, pairs: list[str], flag: str = "--set") -> Any:
-    """The dataclass ``cfg`` with ``KEY=VALUE`` pairs (command-line ``flag``) applied, each
-    value parsed as its field's type (tuples as comma lists, booleans as true/false/1/0); the
-    new config checks its values as it is built."""
-    kinds = {f.name: f for f in fields(cfg)}
-    defaults = type(cfg)()
-    values: dict[str, Any] = {}
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """``cfg`` as JSON-ready values (tuples as lists), the form :func:`from_dict` reads."""
+    out: dict[str, Any] = draccus.encode(cfg)
+    return out
+
+
+def from_dict(cls: type[C], values: dict[str, Any], origin: str = "config") -> C:
+    """A ``cls`` from (possibly partial) nested values, a saved config or overrides merged into
+    one: unknown keys, a value of the wrong type (``true`` for a number, text for a list) and a
+    value its section rejects raise ValueError naming ``origin`` and the key."""
+    _check(cls, values, origin, "")
+    try:
+        out: C = draccus.decode(cls, values)
+    except Exception as e:
+        # draccus wraps a section's own ValueError; say that one.
+        cause = e
+        while cause.__cause__ is not None or cause.__context__ is not None:
+            cause = cause.__cause__ or cause.__context__  # type: ignore[assignment]
+        raise ValueError(f"{origin}: {cause}") from None
+    return out
+
+
+def load_config(name: str) -> TrainConfig:
+    """A recipe by name (:data:`RECIPES`), or a config file: a run's ``config.json`` or any
+    JSON or YAML file of (possibly partial) nested settings."""
+    from pathlib import Path
+
+    import yaml  # type: ignore[import-untyped]
+
+    if name in RECIPES:
+        return RECIPES[name]
+    path = Path(name)
+    if not path.is_file():
+        raise ValueError(f"--config {name!r}: not a recipe {sorted(RECIPES)} or a file")
+    try:
+        values = yaml.safe_load(path.read_text())  # JSON is YAML
+    except yaml.YAMLError as e:
+        raise ValueError(f"--config {name}: not JSON or YAML ({e})") from None
+    return from_dict(TrainConfig, values or {}, str(path))
+
+
+def override(cfg: C, pairs: list[str], flag: str = "--set") -> C:
+    """``cfg`` with ``KEY=VALUE`` pairs (command-line ``flag``) applied: KEY a dotted path
+    (``optim.lr``), VALUE in YAML (``[a,b]`` for a list, ``null`` for none)."""
+    values = to_dict(cfg)
     for pair in pairs:
         key, sep, raw = pair.partition("=")
-        if not sep or key not in kinds:
-            raise ValueError(f"{flag} {pair!r}: expected KEY=VALUE with KEY one of {sorted(kinds)}")
-        default = getattr(defaults, key)
-        kind = str(kinds[key].type)
-        try:
-            if "tuple" in kind:
-                values[key] = tuple(x for x in raw.split(",") if x)
-            elif isinstance(default, bool):
-                if raw.lower() not in ("true", "false", "1", "0"):
-                    raise ValueError
-                values[key] = raw.lower() in ("true", "1")
-            elif isinstance(default, int):
-                values[key] = int(raw)
-            elif isinstance(default, float):
-                values[key] = float(raw)
-            else:
-                values[key] = raw
-        except ValueError:
-            raise ValueError(f"{flag} {pair!r}: {raw!r} is not a valid {kind}") from None
-    return replace(cfg, **values)
+        if not sep or not key:
+            raise ValueError(f"{flag} {pair!r}: expected KEY=VALUE")
+        *path, leaf = key.split(".")
+        node = values
+        for i, part in enumerate(path):
+            if not isinstance(node.get(part), dict):
+                where = ".".join(path[: i + 1])
+                raise ValueError(f"{flag} {pair!r}: {where} is not a section; {_keys(type(cfg))}")
+            node = node[part]
+        if leaf not in node or isinstance(node[leaf], dict):
+            raise ValueError(f"{flag} {pair!r}: no setting {key}; {_keys(type(cfg))}")
+        # Text settings take the text as given ("2024" is a folder name, not a number).
+        node[leaf] = raw if isinstance(node[leaf], str) else parse_string(raw)
+    return from_dict(type(cfg), values, flag)
+
+
+def _check(cls: type, values: Any, origin: str, prefix: str) -> None:
+    """Strict types where draccus would coerce: it turns text into a list of characters and
+    ``true`` into 1."""
+    if not isinstance(values, dict):
+        raise ValueError(f"{origin}: {prefix.rstrip('.') or 'the config'} must be a mapping")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    for key, value in values.items():
+        name = prefix + key
+        if key not in known:
+            raise ValueError(f"{origin}: no setting {name}; {_keys(cls, prefix)}")
+        kinds = _kinds(hints[key])
+        if len(kinds) == 1 and is_dataclass(kinds[0]):
+            _check(kinds[0], value, origin, name + ".")  # type: ignore[arg-type]
+            continue
+        if not any(_fits(value, kind) for kind in kinds):
+            want = " or ".join("null" if k is NoneType else _name(k) for k in kinds)
+            raise ValueError(f"{origin}: {name} = {value!r} is not {want}")
+
+
+def _kinds(hint: Any) -> tuple[Any, ...]:
+    if isinstance(hint, UnionType) or typing.get_origin(hint) is typing.Union:
+        return typing.get_args(hint)
+    return (hint,)
+
+
+def _fits(value: Any, kind: Any) -> bool:
+    if kind is NoneType:
+        return value is None
+    if typing.get_origin(kind) is tuple:
+        return isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
+    if kind is float:
+        return type(value) in (int, float) or (type(value) is str and _is_float(value))
+    return type(value) is kind
+
+
+def _is_float(text: str) -> bool:
+    # YAML 1.1 reads "1e-4" as text; float() reads it as the number a user meant.
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _name(kind: Any) -> str:
+    if typing.get_origin(kind) is tuple:
+        return "a list of text"
+    return {"int": "an integer", "float": "a number", "bool": "true or false"}.get(
+        kind.__name__, "text"
+    )
+
+
+def _keys(cls: type, prefix: str = "") -> str:
+    return "known: " + ", ".join(name for name, _ in _leaves(cls, prefix))
+
+
+def _leaves(cls: type, prefix: str = "") -> list[tuple[str, Any]]:
+    """(dotted name, default) of every setting of ``cls``."""
+    hints = typing.get_type_hints(cls)
+    out: list[tuple[str, Any]] = []
+    for f in fields(cls):
+        kind = hints[f.name]
+        if is_dataclass(kind):
+            out += _leaves(kind, f"{prefix}{f.name}.")  # type: ignore[arg-type]
+        else:
+            default = f.default if f.default is not dataclasses.MISSING else None
+            out.append((prefix + f.name, default))
+    return out
 
 
 def settings_help() -> str:
     """Every setting of :class:`TrainConfig` with its default, for ``abot train --help``."""
-    rows = [f"  {f.name:<16} {getattr(_DEFAULTS, f.name)!r}" for f in fields(TrainConfig)]
-    return "settings (--set KEY=VALUE; default shown):\n" + "\n".join(rows)
+    derived = {f"policy.{name}" for name in FROM_DATA}
+    rows = [
+        f"  {name:<22} {default!r}" + ("  (read from the data)" if name in derived else "")
+        for name, default in _leaves(TrainConfig)
+    ]
+    return "settings (--set SECTION.KEY=VALUE, the value in YAML; default shown):\n" + "\n".join(
+        rows
+    )

@@ -30,27 +30,28 @@ class Data:
         from abot.data.sampling import FrameIndex, FrameSampler, frame_probabilities
         from abot.data.split import validation_episodes
 
-        if not cfg.data:
-            raise ValueError("TrainConfig.data: give the UniACT dataset folder (--data)")
+        d = cfg.data
+        if not d.path:
+            raise ValueError("data.path: give the UniACT dataset folder (--data)")
         self.ds = UniActDataset(
-            cfg.data,
-            horizon=cfg.horizon,
-            mode=cfg.norm,  # type: ignore[arg-type]
-            cameras=None if cfg.cameras is None else list(cfg.cameras),
-            native_state=cfg.native_state,
-            image_size=cfg.image_size or None,
+            d.path,
+            horizon=cfg.policy.horizon,
+            mode=d.norm,  # type: ignore[arg-type]
+            cameras=None if d.cameras is None else list(d.cameras),
+            native_state=d.native_state,
+            image_size=d.image_size or None,
         )
         index = FrameIndex.from_dataset(self.ds)
-        rule = _split_rule(cfg.val_split)
+        rule = _split_rule(d.val_split)
         self.val_episodes = validation_episodes(
             index, {n: rule for n in index.dataset_names}, seed=cfg.seed
         )
         val = index.restrict(self.val_episodes)
         self.train_frames = ~val
-        p = frame_probabilities(index, cfg.sampling, keep=~val, inner=cfg.inner)
+        p = frame_probabilities(index, d.sampling, keep=~val, inner=d.inner)
         self.sampler = FrameSampler(p, seed=cfg.seed, rank=rank, world_size=world)
         frames = np.flatnonzero(val)
-        take = np.linspace(0, len(frames) - 1, min(cfg.val_frames, len(frames))).astype(int)
+        take = np.linspace(0, len(frames) - 1, min(cfg.log.val_frames, len(frames))).astype(int)
         self.val_frames = frames[take] if len(frames) else frames
         self.cameras = tuple(self.ds.cameras)
         first = self.ds.get_batch([0])
@@ -58,7 +59,7 @@ class Data:
         if any(h != w for h, w in shapes):
             raise ValueError(
                 f"cameras {list(self.cameras)} are stored at {sorted(shapes)}; the policy takes "
-                "square images: set image_size"
+                "square images: set data.image_size"
             )
         self.image_size = max((w for _, w in shapes), default=0)
         self.vocabulary = tuple(vocabulary(list(self.ds.tasks.values())))

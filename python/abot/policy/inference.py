@@ -24,8 +24,8 @@ import torch
 from abot.data.images import resize
 from abot.data.stats import load_stats_file
 from abot.keys import ACTION, ACTION_MASK, IMAGE_PREFIX, NATIVE_STATE, STATE
-from abot.policy.config import PolicyConfig
-from abot.policy.model import AMLPolicy, read_policy_file
+from abot.policy.config import PolicyConfig, from_dict
+from abot.policy.model import POLICY_FILE, AMLPolicy, read_policy_file
 from abot_core import codec
 from abot_core.rotation import rotvec_continuous
 
@@ -61,7 +61,7 @@ class TrainedPolicy:
             raise FileNotFoundError(f"{checkpoint}: no checkpoint (state.json) there")
         self.path = path
         info = read_policy_file(path)
-        self.cfg = PolicyConfig.from_dict(info["policy"])
+        self.cfg = from_dict(PolicyConfig, info["policy"], str(path / POLICY_FILE))
         self.mode, self.level = info["mode"], info["level"]
         meta = json.loads((path / "abot_sources.json").read_text())
         names = [d["name"] for d in meta["datasets"]]

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from abot.keys import ACTION, ACTION_MASK, META_SOURCES, META_STATS, STATE
-from abot.policy.config import PolicyConfig
+from abot.policy.config import PolicyConfig, from_dict, to_dict
 from abot.policy.dit import CONFIGS, ActionExpert
 from abot.policy.features import EmbeddedFeatures, FeatureProvider
 from abot.policy.flow import FlowHead
@@ -124,7 +124,7 @@ class AMLPolicy(nn.Module):
             src = Path(data) / name
             shutil.copy(src if src.is_file() else Path(data) / Path(name).name, folder)
         mode, level = norm
-        info = {"policy": self.cfg.to_dict(), "mode": mode, "level": level}
+        info = {"policy": to_dict(self.cfg), "mode": mode, "level": level}
         (folder / POLICY_FILE).write_text(json.dumps(info, indent=1))
 
     @classmethod
@@ -132,7 +132,7 @@ class AMLPolicy(nn.Module):
         """The policy :meth:`save_pretrained` wrote to ``folder`` (EMA weights when there are
         any and ``ema``), in eval mode."""
         info = read_policy_file(folder)
-        model = cls(PolicyConfig.from_dict(info["policy"]))
+        model = cls(from_dict(PolicyConfig, info["policy"], str(Path(folder) / POLICY_FILE)))
         model.load_weights(folder, ema=ema)
         return model.eval()
 

@@ -1,9 +1,10 @@
 """``abot train``: the AML policy (and/or the FAST head) on a UniACT dataset.
 
-One :class:`TrainConfig` holds every setting; named recipes (:data:`RECIPES`) give the report's
-two stages — ``pretrain`` (flow + FAST heads) and ``sft`` (from a checkpoint, lower learning
-rate, dropout, action-noise perturbation) — and ``demo``. AdamW with linear warm-up and cosine
-decay, gradient clipping, optional EMA of the weights, bf16 autocast on GPU.
+One :class:`TrainConfig` holds every setting, in sections; named recipes (:data:`RECIPES`)
+give the report's two stages — ``pretrain`` (flow + FAST heads) and ``sft`` (from a
+checkpoint, lower learning rate, dropout, action-noise perturbation) — and ``demo``. AdamW
+with linear warm-up and cosine decay, gradient clipping, optional EMA of the weights, bf16
+autocast on GPU.
 
 Runs under torchrun as DDP (gloo on CPU, nccl on GPU); each rank draws its own positions of
 the one sample stream (:class:`abot.data.sampling.FrameSampler`). A checkpoint
@@ -20,7 +21,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +31,7 @@ from torch import nn
 
 from abot.keys import ACTION, ACTION_MASK
 from abot.policy.checkpoint import CHECKPOINTS, latest_checkpoint, save_checkpoint
-from abot.policy.config import TrainConfig
+from abot.policy.config import OptimConfig, TrainConfig, to_dict
 from abot.policy.data import Data
 from abot.policy.model import AMLPolicy
 from abot.policy.validation import validate, validate_fast
@@ -38,7 +39,7 @@ from abot.policy.validation import validate, validate_fast
 METRICS = "metrics.jsonl"
 
 
-def lr_at(cfg: TrainConfig, step: int) -> float:
+def lr_at(cfg: OptimConfig, step: int) -> float:
     """Linear warm-up to ``lr``, then cosine decay to ``min_lr`` at ``max_steps``."""
     if step < cfg.warmup:
         return cfg.lr * (step + 1) / cfg.warmup
@@ -73,7 +74,9 @@ def _fast_tokenizer(cfg: TrainConfig, data: Data, out: Path) -> tuple[Any, int]:
         keep = np.setdiff1d(np.arange(len(data.ds)), data.val_frames)
         idx = rng.choice(keep, size=min(5000, len(keep)), replace=False)
         chunks = data.ds.get_batch(np.sort(idx))[ACTION].astype(np.float64)
-        tok = FastTokenizer.fit(chunks, scale=cfg.fast_scale, vocab_size=cfg.fast_vocab)
+        tok = FastTokenizer.fit(
+            chunks, scale=cfg.policy.fast_scale, vocab_size=cfg.policy.fast_vocab
+        )
         tok.save(path)
         longest = max(len(t) for t in tok.encode(chunks))
         (path / "abot_longest.json").write_text(json.dumps({"longest": longest}))
@@ -116,11 +119,17 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     resume = latest_checkpoint(out) if (out / CHECKPOINTS).is_dir() else None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=1))
+        (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
     _barrier()
-    pcfg = cfg.policy_config(data.cameras, data.vocabulary, data.image_size, data.ds.native_dim)
+    pcfg = replace(
+        cfg.policy,
+        cameras=data.cameras,
+        vocabulary=data.vocabulary,
+        image_size=data.image_size,
+        native_state=data.ds.native_dim,
+    )
     tokenizer = None
-    if cfg.head in ("fast", "both"):
+    if cfg.policy.head in ("fast", "both"):
         tokenizer, longest = _fast_tokenizer(cfg, data, out)
         # Room for twice the longest fitted sequence; longer targets are cut (and counted).
         pcfg = replace(pcfg, fast_vocab=tokenizer.bpe_vocab_size, fast_len=2 * longest)
@@ -136,9 +145,15 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         if src is None:
             raise FileNotFoundError(f"init {cfg.init!r}: no checkpoint there")
         model.load_weights(src, ema=True)
-    ema = {k: v.detach().clone() for k, v in model.state_dict().items()} if cfg.ema > 0 else None
+    ema = (
+        {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if cfg.optim.ema > 0
+        else None
+    )
     buffers = {k for k, _ in model.named_buffers()}  # constants: copied, not averaged
-    opt = torch.optim.AdamW(_param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=(0.9, 0.95))
+    opt = torch.optim.AdamW(
+        _param_groups(model, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=(0.9, 0.95)
+    )
     step = 0
     if resume is not None:
         state = json.loads((resume / "state.json").read_text())
@@ -173,19 +188,19 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     )
     loader = make_loader(
         data.ds,
-        cfg.batch_size,
+        cfg.data.batch_size,
         data.sampler,
-        num_workers=cfg.workers,
-        persistent_workers=cfg.workers > 0,
+        num_workers=cfg.data.workers,
+        persistent_workers=cfg.data.workers > 0,
         drop_last=True,
     )
     autocast = device.type == "cuda"
     metrics = (out / METRICS).open("a") if rank == 0 else None
     bar = None
-    if rank == 0 and cfg.progress:
+    if rank == 0 and cfg.log.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.max_steps, initial=step, desc="train", unit="step")
+        bar = tqdm(total=cfg.optim.max_steps, initial=step, desc="train", unit="step")
     t0, seen = time.perf_counter(), 0
     # Steps whose gradient was clipped and steps, since the last metrics row (the count stays
     # on the device: reading it every step would synchronise a GPU).
@@ -193,14 +208,14 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     since = 0
     model.train()
     last = resume
-    while step < cfg.max_steps:
+    while step < cfg.optim.max_steps:
         for batch in loader:
-            if step >= cfg.max_steps:
+            if step >= cfg.optim.max_steps:
                 break
             for g in opt.param_groups:
-                g["lr"] = lr_at(cfg, step)
-            if cfg.action_noise > 0:
-                noise = torch.randn(batch[ACTION].shape, generator=gen) * cfg.action_noise
+                g["lr"] = lr_at(cfg.optim, step)
+            if cfg.optim.action_noise > 0:
+                noise = torch.randn(batch[ACTION].shape, generator=gen) * cfg.optim.action_noise
                 batch[ACTION] = batch[ACTION] + noise * batch[ACTION_MASK]
             fast_targets, cut = None, 0
             if tokenizer is not None:
@@ -211,23 +226,25 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                 losses = ddp(batch, gen, fast_targets)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
-            gnorm = nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
-            clipped, since = clipped + (gnorm > cfg.clip), since + 1
+            gnorm = nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip)
+            clipped, since = clipped + (gnorm > cfg.optim.clip), since + 1
             opt.step()
             if ema is not None:
                 with torch.no_grad():
-                    torch._foreach_lerp_(averaged[0], averaged[1], 1 - cfg.ema)
+                    torch._foreach_lerp_(averaged[0], averaged[1], 1 - cfg.optim.ema)
                     if copied[0]:
                         torch._foreach_copy_(copied[0], copied[1])
             step += 1
             seen += len(batch[ACTION]) * world
             if bar is not None:
                 bar.update(1)
-            if metrics is not None and (step % cfg.log_every == 0 or step == cfg.max_steps):
+            if metrics is not None and (
+                step % cfg.log.log_every == 0 or step == cfg.optim.max_steps
+            ):
                 rate = seen / (time.perf_counter() - t0)
                 row: dict[str, object] = {
                     "step": step,
-                    "lr": lr_at(cfg, step - 1),
+                    "lr": lr_at(cfg.optim, step - 1),
                     "grad_norm": float(gnorm),
                     "clipped_share": float(clipped) / since,
                     "samples_per_s": rate,
@@ -240,7 +257,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                 metrics.flush()
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.4f}")
-            if step % cfg.val_every == 0 or step == cfg.max_steps:
+            if step % cfg.log.val_every == 0 or step == cfg.optim.max_steps:
                 if rank == 0 and metrics is not None:
                     shadow = _with_ema(model, ema)
                     v = validate(shadow, data, cfg, device)
@@ -249,10 +266,10 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                         row["validation_fast"] = validate_fast(shadow, data, cfg, tokenizer)
                     metrics.write(json.dumps(row) + "\n")
                     metrics.flush()
-            if step % cfg.ckpt_every == 0 or step == cfg.max_steps:
+            if step % cfg.log.ckpt_every == 0 or step == cfg.optim.max_steps:
                 if rank == 0:
                     last = save_checkpoint(
-                        out, step, model, ema, opt, data, loader, gen, cfg, cfg.keep
+                        out, step, model, ema, opt, data, loader, gen, cfg, cfg.log.keep
                     )
                 _barrier()
         else:

@@ -1,8 +1,12 @@
-"""Validation during training: the sampled chunks' MAE in unified units on held-out frames,
-overall and per dataset and embodiment, and the FAST head's decoded chunks."""
+"""Validation: the sampled chunks' MAE in unified units on a run's held-out frames, overall and
+per dataset and embodiment (during training, and of a saved checkpoint for ``abot eval``), and
+the FAST head's decoded chunks."""
 
 from __future__ import annotations
 
+import json
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,10 +30,10 @@ def validate_fast(model: AMLPolicy, data: Data, cfg: TrainConfig, tokenizer: Any
     was = model.training
     model.eval()
     failures, errs = 0, []
-    for i in range(0, len(data.val_frames), cfg.batch_size):
-        batch = data.ds.get_batch(data.val_frames[i : i + cfg.batch_size])
+    for i in range(0, len(data.val_frames), cfg.data.batch_size):
+        batch = data.ds.get_batch(data.val_frames[i : i + cfg.data.batch_size])
         tb = to_torch(batch)
-        actions, valid = decode_tokens(tokenizer, model.sample_tokens(tb), cfg.horizon)
+        actions, valid = decode_tokens(tokenizer, model.sample_tokens(tb), cfg.policy.horizon)
         failures += int((~valid).sum())
         d = batch["dataset_id"]
         p_u = data.ds.unnormalize_actions(actions, d)
@@ -59,11 +63,11 @@ def validate(
     model.eval()
     gen = torch.Generator().manual_seed(cfg.seed)
     errs, masks, ds_ids, emb_ids = [], [], [], []
-    for i in range(0, len(data.val_frames), cfg.batch_size):
-        idx = data.val_frames[i : i + cfg.batch_size]
+    for i in range(0, len(data.val_frames), cfg.data.batch_size):
+        idx = data.val_frames[i : i + cfg.data.batch_size]
         batch = data.ds.get_batch(idx)
         tb = to_torch(batch)
-        pred = model.sample(tb, steps=cfg.steps, generator=gen).float().cpu().numpy()
+        pred = model.sample(tb, steps=cfg.policy.steps, generator=gen).float().cpu().numpy()
         d = batch["dataset_id"]
         p_u = data.ds.unnormalize_actions(pred, d)
         t_u = data.ds.unnormalize_actions(batch[ACTION], d)
@@ -90,3 +94,42 @@ def validate(
     result["embodiments"] = {embodiments[int(e)]: block(emb_id == e) for e in np.unique(emb_id)}
     model.train(was)
     return result
+
+
+def checkpoint_config(checkpoint: str | Path) -> tuple[Path, TrainConfig]:
+    """The checkpoint folder and the :class:`TrainConfig` of the run that wrote it."""
+    from abot.policy.checkpoint import latest_checkpoint
+    from abot.policy.config import from_dict
+
+    path = latest_checkpoint(checkpoint)
+    if path is None:
+        raise FileNotFoundError(f"{checkpoint}: no checkpoint (state.json) there")
+    saved = json.loads((path / "state.json").read_text())["train"]
+    return path, from_dict(TrainConfig, saved, str(path / "state.json"))
+
+
+def validation_mae(checkpoint: str | Path, steps: int | None = None) -> dict[str, Any]:
+    """Validation MAE of the checkpoint (EMA weights if any) on its run's held-out episodes."""
+    from abot.policy.inference import TrainedPolicy
+
+    path, cfg = checkpoint_config(checkpoint)
+    if not Path(cfg.data.path).is_dir():
+        raise FileNotFoundError(f"{path}: its training data {cfg.data.path} is not there")
+    cfg = replace(cfg, policy=replace(cfg.policy, steps=steps or cfg.policy.steps))
+    data = Data(cfg, 0, 1)
+    policy = TrainedPolicy(path, steps=cfg.policy.steps)
+    return validate(policy.model, data, cfg, torch.device("cpu"))
+
+
+def mae_table(v: dict[str, Any]) -> str:
+    """Validation MAE as a plain-text table."""
+    if not v:
+        return "(no validation episodes: every task has a single episode)"
+    rows: list[tuple[str, ...]] = [("group", "MAE", "pos (m)", "rot (rad)", "gripper")]
+    groups = [("overall", v["overall"])]
+    groups += [(f"dataset {k}", b) for k, b in v.get("datasets", {}).items()]
+    groups += [(f"embodiment {k}", b) for k, b in v.get("embodiments", {}).items()]
+    for name, b in groups:
+        rows.append((name, *(f"{b[k]:.4f}" for k in ("mae", "mae_pos", "mae_rot", "mae_grip"))))
+    widths = [max(len(r[i]) for r in rows) for i in range(5)]
+    return "\n".join("  ".join(x.ljust(w) for x, w in zip(r, widths, strict=True)) for r in rows)

@@ -4,7 +4,8 @@ task succeeded.
 The loop: observation → ``policy.act`` → a chunk of native actions → the first ``k`` go to the
 env (receding horizon) → re-plan. A policy is anything with ``reset(task, instruction, seed)``
 and ``act(observation) -> (K, action_dim)`` native actions. The scripted expert, a replay of
-recorded actions and the trained AML policy all fit; :class:`ThroughUnified` routes any policy's
+recorded actions and the trained AML policy (:func:`closed_loop` from a checkpoint) all fit;
+:class:`ThroughUnified` routes any policy's
 actions through ``to_unified`` → ``from_unified``.
 
 Episodes run in worker processes; each result is appended to ``results.jsonl`` as it finishes,
@@ -14,6 +15,7 @@ episode with the reason instead of ending the run; so does the per-episode time 
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -303,3 +305,40 @@ def table(summary: dict[str, Any]) -> str:
         )
     widths = [max(len(r[i]) for r in rows) for i in range(5)]
     return "\n".join("  ".join(v.ljust(w) for v, w in zip(r, widths, strict=True)) for r in rows)
+
+
+def closed_loop(
+    checkpoint: str | Path,
+    suite: str,
+    tasks: tuple[str, ...] | None,
+    episodes: int,
+    out: str | Path,
+    *,
+    steps: int | None = None,
+    execute: int = 8,
+    seed: int = 0,
+    videos: int = 0,
+    workers: int | None = None,
+    time_limit: float = 300.0,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Success rates of a trained checkpoint on ``suite`` (:func:`evaluate`'s summary)."""
+    from abot.policy.inference import TrainedPolicy, policy_factory
+
+    probe = TrainedPolicy(checkpoint, steps=steps, execute=execute, seed=seed)
+    s = get_suite(suite)
+    cfg = EvalConfig(
+        suite=suite,
+        tasks=tuple(tasks or s.default_tasks),
+        episodes=episodes,
+        seed=seed,
+        execute=1,  # the policy re-plans itself every `execute` steps
+        time_limit=time_limit,
+        cameras=probe.sim_cameras,
+        size=probe.cfg.image_size or 128,
+        videos=videos,
+    )
+    factory = functools.partial(
+        policy_factory, str(probe.path), steps=steps, execute=execute, seed=seed
+    )
+    return evaluate(cfg, factory, out, workers=workers, progress=progress)
