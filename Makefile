@@ -38,6 +38,8 @@ $(SYSTEM): | $(PY)
 $(DEPS): requirements.txt $(SYSTEM) | $(PY)
 	$(PY) -m pip install -q --no-cache-dir --upgrade pip
 	$(PY) -m pip install -q --no-cache-dir -r requirements.txt
+	# openpi's own client, for the server's wire test; it pins numpy < 2, which it does not need
+	$(PY) -m pip install -q --no-cache-dir --no-deps openpi-client==0.1.2
 	touch $@
 
 $(BUILD): $(DEPS) $(RUST_SRC)

@@ -112,10 +112,61 @@ def _policy_factory(spec: str, suite: str, through_unified: bool) -> Callable[[]
     return functools.partial(ev.unified_wrapper, base, spec_)
 
 
+def _remote_eval(args: argparse.Namespace) -> None:
+    """A policy behind ``abot serve`` in the harness (it re-plans every ``--execute`` steps)."""
+    import functools
+
+    from abot.serve import RemotePolicy
+    from abot.sim.evaluate import EvalConfig, evaluate
+    from abot.sim.suites import get_suite
+
+    probe = RemotePolicy(args.policy, args.token)
+    meta = probe.metadata
+    probe.close()
+    cfg = EvalConfig(
+        suite=args.suite,
+        tasks=tuple(args.tasks or get_suite(args.suite).default_tasks),
+        episodes=args.episodes,
+        seed=args.seed,
+        execute=1,
+        time_limit=args.time_limit,
+        cameras=tuple(meta["image_keys"]),
+        size=meta["image_size"] or args.size,
+        videos=args.videos,
+    )
+    factory = functools.partial(RemotePolicy, args.policy, args.token, args.execute)
+    evaluate(cfg, factory, args.out, workers=args.workers)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import os
+
+    from abot.policy.inference import TrainedPolicy
+    from abot.serve import PolicyServer
+
+    policy = TrainedPolicy(
+        args.run, dataset=args.embodiment, steps=args.steps, seed=args.seed, device=args.device
+    )
+    token = args.token or os.environ.get("ABOT_SERVE_TOKEN") or None
+    PolicyServer(
+        policy,
+        host=args.host,
+        port=args.port,
+        inputs=args.inputs,
+        token=token,
+        prompt=args.prompt,
+        max_bytes=args.max_mb << 20,
+    ).serve_forever()
+    return 0
+
+
 def _sim_eval(args: argparse.Namespace) -> int:
     from abot.sim.evaluate import EvalConfig, evaluate
     from abot.sim.suites import EVAL, RECORD, get_suite
 
+    if args.policy.startswith(("ws://", "wss://")):
+        _remote_eval(args)
+        return 0
     if args.policy not in ("expert",) and not args.policy.startswith("replay:"):
         _closed_loop(args, args.policy, time_limit=args.time_limit)
         return 0
@@ -201,6 +252,7 @@ EXTRAS = {
         "torch",
     },
     "train": {"torchvision", "safetensors", "transformers"},
+    "serve": {"websockets", "msgpack"},
     "sim": {"lerobot", "metaworld", "gym_aloha", "mujoco", "dm_control", "scipy", "datasets"},
 }
 
@@ -350,7 +402,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     rec.add_argument("--workers", type=int, default=None)
     ev = simsub.add_parser("eval", help="closed-loop success rates of a policy")
-    ev.add_argument("--policy", required=True, help="expert, replay:DATASET or a checkpoint")
+    ev.add_argument(
+        "--policy",
+        required=True,
+        help="expert, replay:DATASET, a checkpoint, or ws://HOST:PORT (abot serve)",
+    )
+    ev.add_argument("--token", help="the shared token of a policy server (ws://)")
     ev.add_argument("--steps", type=int, default=None, help="Euler steps of a checkpoint")
     ev.add_argument("--suite", required=True, choices=["metaworld", "aloha"])
     ev.add_argument("--tasks", nargs="*")
@@ -367,6 +424,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ev.add_argument("--out", required=True, help="results folder (resumed if it exists)")
     ev.add_argument("--workers", type=int, default=None)
+    srv = sub.add_parser(
+        "serve", help="serve a checkpoint over a websocket (openpi's protocol; GET /healthz)"
+    )
+    srv.add_argument("run", help="a checkpoint, a training run folder or a saved policy")
+    srv.add_argument(
+        "--embodiment", help="which member of the training mix (dataset or embodiment name)"
+    )
+    srv.add_argument("--host", default="127.0.0.1", help="0.0.0.0 to serve other machines")
+    srv.add_argument("--port", type=int, default=8000)
+    srv.add_argument(
+        "--inputs",
+        default="abot",
+        choices=["abot", "libero", "aloha"],
+        help="observation keys: abot's, or those of openpi's LIBERO / ALOHA example clients",
+    )
+    srv.add_argument(
+        "--token",
+        help="shared token; clients send 'Authorization: Api-Key TOKEN' "
+        "(default: $ABOT_SERVE_TOKEN; none: anyone may call)",
+    )
+    srv.add_argument("--prompt", default="", help="instruction when a client sends none")
+    srv.add_argument("--steps", type=int, default=None, help="Euler steps (default: trained)")
+    srv.add_argument("--seed", type=int, default=0)
+    srv.add_argument("--device", default="cpu")
+    srv.add_argument("--max-mb", type=int, default=16, help="largest request in MiB")
     args = parser.parse_args(argv)
     try:
         if args.command == "demo":
@@ -400,6 +482,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _convert(args)
         if args.command == "sampling-report":
             return _sampling_report(args)
+        if args.command == "serve":
+            return _serve(args)
         if args.command == "sim":
             return _sim_record(args) if args.sim_command == "record" else _sim_eval(args)
     except (FileNotFoundError, ValueError, RuntimeError) as e:

@@ -22,8 +22,8 @@ from abot.policy.config import (
     OptimConfig,
     PolicyConfig,
     TrainConfig,
-    _leaves,
     override,
+    settings,
 )
 from abot.policy.features import EmbeddedFeatures, Fused3D, random_shift, vocabulary
 from abot.policy.model import read_policy_file
@@ -582,7 +582,7 @@ def test_a_saved_config_loads_back_unchanged(tmp_path):
     text = settings_help()
     assert "  optim.lr               0.0003\n" in text
     assert "  policy.cameras         ()  (read from the data)" in text
-    leaves = _leaves(TrainConfig)
+    leaves = settings(TrainConfig)
     assert len(leaves) > 50 and all(f"\n  {name} " in text for name, _ in leaves)
 
 

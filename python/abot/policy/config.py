@@ -341,17 +341,17 @@ def _name(kind: Any) -> str:
 
 
 def _keys(cls: type, prefix: str = "") -> str:
-    return "known: " + ", ".join(name for name, _ in _leaves(cls, prefix))
+    return "known: " + ", ".join(name for name, _ in settings(cls, prefix))
 
 
-def _leaves(cls: type, prefix: str = "") -> list[tuple[str, Any]]:
+def settings(cls: type, prefix: str = "") -> list[tuple[str, Any]]:
     """(dotted name, default) of every setting of ``cls``."""
     hints = typing.get_type_hints(cls)
     out: list[tuple[str, Any]] = []
     for f in fields(cls):
         kind = hints[f.name]
         if is_dataclass(kind):
-            out += _leaves(kind, f"{prefix}{f.name}.")  # type: ignore[arg-type]
+            out += settings(kind, f"{prefix}{f.name}.")  # type: ignore[arg-type]
         else:
             default = f.default if f.default is not dataclasses.MISSING else None
             out.append((prefix + f.name, default))
@@ -363,7 +363,7 @@ def settings_help() -> str:
     derived = {f"policy.{name}" for name in FROM_DATA}
     rows = [
         f"  {name:<22} {default!r}" + ("  (read from the data)" if name in derived else "")
-        for name, default in _leaves(TrainConfig)
+        for name, default in settings(TrainConfig)
     ]
     return "settings (--set SECTION.KEY=VALUE, the value in YAML; default shown):\n" + "\n".join(
         rows

@@ -1,9 +1,10 @@
 """A trained checkpoint as a deployable policy: native observation in, native actions out.
 
 :meth:`TrainedPolicy.predict` builds the unified state exactly as training saw it (end-effector
-pose through the source's action spec, the rotation vector continued from the previous frame
-as the conversion does within an episode), normalises it with the dataset's statistics, samples
-a normalised unified chunk, unnormalises it and maps it back with ``from_unified``.
+pose through the source's action spec, the rotation vector continued from the previous
+prediction's, as the conversion continues it within an episode), normalises it with the
+dataset's statistics, samples a normalised unified chunk, unnormalises it and maps it back with
+``from_unified``.
 
 A unified action is a step from the state it is taken in; :meth:`act` (the simulation
 harness's interface) therefore converts each row of the chunk with the live state when it is
@@ -33,8 +34,8 @@ from abot_core.rotation import rotvec_continuous
 class TrainedPolicy:
     """Args:
     checkpoint: a checkpoint folder (or a training ``out`` folder: its newest checkpoint).
-    dataset: which of the training mix's datasets (name) the robot is — its action spec,
-        statistics and cameras; default the only / first one.
+    dataset: which of the training mix's datasets the robot is (its name, or its
+        embodiment's) — its action spec, statistics and cameras; default the only / first one.
     steps: Euler steps (default: the checkpoint's).
     execute: actions run per chunk by :meth:`act` before re-planning.
     camera_map: dataset camera name → key of ``observation["images"]`` (default: the source
@@ -65,10 +66,17 @@ class TrainedPolicy:
         self.mode, self.level = info["mode"], info["level"]
         meta = json.loads((path / "abot_sources.json").read_text())
         names = [d["name"] for d in meta["datasets"]]
+        embodiments = [d.get("embodiment", "") for d in meta["datasets"]]
         name = dataset or names[0]
+        if name not in names and name in embodiments:
+            name = names[embodiments.index(name)]
         if name not in names:
-            raise ValueError(f"dataset {name!r} not in the checkpoint's mix {names}")
+            raise ValueError(
+                f"dataset {name!r} not in the checkpoint's mix: datasets {names}, "
+                f"embodiments {embodiments}"
+            )
         entry = meta["datasets"][names.index(name)]
+        self.dataset, self.embodiment = name, str(entry.get("embodiment", ""))
         self.spec = codec.ActionSpec.from_dict(entry["spec"])
         stats = load_stats_file(path / "abot_stats.json")
         group = {
@@ -166,10 +174,11 @@ class TrainedPolicy:
     def act(self, observation: dict[str, Any]) -> np.ndarray:
         """One native action (1, action_dim): the next row of the current chunk converted at
         the live state, re-planning every ``execute`` steps."""
+        # The rotation vector's continuity runs from one re-plan to the next (a step of less
+        # than pi between them picks the same branch as frame by frame), so a policy served
+        # over the network, which sees only the re-planning frames, acts the same.
         if self._chunk is None or self._used >= min(self.execute, len(self._chunk)):
             self._chunk, self._used = self.predict_unified(observation), 0
-        else:  # keep the rotation vector's continuity frame by frame
-            self._unified_state(np.asarray(observation["state"], np.float64))
         row = self._chunk[self._used : self._used + 1]
         self._used += 1
         state = np.asarray(observation["state"], np.float64)[None]
