@@ -120,6 +120,11 @@ def _remote_eval(args: argparse.Namespace) -> None:
     from abot.sim.evaluate import EvalConfig, evaluate
     from abot.sim.suites import get_suite
 
+    if args.steps is not None or args.through_unified:
+        raise ValueError(
+            "--steps and --through-unified do not apply to a served policy (give --steps to "
+            "abot serve; it returns native actions)"
+        )
     probe = RemotePolicy(args.policy, args.token)
     meta = probe.metadata
     probe.close()

@@ -21,10 +21,13 @@ Observation keys (``--inputs``):
   (``main``), ``cam_left_wrist`` / ``cam_right_wrist`` (``left_wrist`` / ``right_wrist``), CHW;
   it sends no ``prompt``, so ``--prompt`` gives the instruction.
 
-Each connection is an episode of its own (sampling noise and rotation-vector continuity); a
+Each connection starts an episode of its own (sampling noise and rotation-vector continuity); a
 message ``{"reset": {"seed": S}}`` starts a new one, as :meth:`TrainedPolicy.reset` does, and
-replies ``{"reset": S}``. Replies also carry ``unified_actions`` (H, 14), which
-:class:`RemotePolicy` converts row by row at the live state, exactly as the in-process policy.
+replies ``{"reset": S}``. openpi's clients never send it (their ``reset()`` is local), so over
+one of their connections the noise stream and the rotation continuity run on from episode to
+episode; the seed of a fresh connection is ``abot serve --seed``. Replies also carry
+``unified_actions`` (H, 14), which :class:`RemotePolicy` converts row by row at the live state,
+exactly as the in-process policy.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import http
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -88,7 +92,10 @@ def _decode(obj: dict[Any, Any]) -> Any:
             raise ValueError(f"array data of {len(obj[b'data'])} bytes does not fill {shape}")
         return np.frombuffer(obj[b"data"], dtype=dtype).reshape(shape)
     if _SCALAR in obj:
-        return np.dtype(obj[b"dtype"]).type(obj[b"data"])
+        dtype = np.dtype(obj[b"dtype"])
+        if dtype.kind not in _KINDS or type(obj[b"data"]) not in (bool, int, float):
+            raise ValueError(f"scalar of dtype {dtype} refused")
+        return dtype.type(obj[b"data"])
     return obj
 
 
@@ -120,7 +127,6 @@ def metadata(policy: TrainedPolicy, dataset: str, inputs: str) -> dict[str, Any]
         "action_dim": spec.action_dim,
         "state_dim": spec.state_dim,
         "horizon": policy.cfg.horizon,
-        "execute": policy.execute,
         "steps": policy.steps,
         "cameras": list(policy.cfg.cameras),
         "image_keys": list(policy.sim_cameras),
@@ -199,21 +205,36 @@ class PolicyServer:
             raise ValueError(f"inputs must be one of {sorted(INPUTS)}, got {inputs!r}")
         self.policy, self.host, self.port = policy, host, port
         self.inputs, self.token, self.prompt, self.max_bytes = inputs, token, prompt, max_bytes
+        if inputs != "abot":
+            mapped = set(INPUTS[inputs]["images"].values())
+            unmapped = [c for c in policy.cfg.cameras if c not in mapped]
+            if unmapped:
+                raise ValueError(
+                    f"inputs {inputs!r}: the policy's cameras {unmapped} have no key in openpi's "
+                    f"{inputs} client (it sends {sorted(mapped)}); use --inputs abot"
+                )
         self.meta = metadata(policy, policy.dataset, inputs)
+        # One inference at a time: the weights (and a VLM's tokenizer) are shared, and each
+        # call already uses every torch thread.
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="abot-infer")
 
     def _request(self, connection: Any, request: Any) -> Any:
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if self.token:
-            given = request.headers.get("Authorization", "")
-            if not hmac.compare_digest(given, f"Api-Key {self.token}"):
+            # As bytes: header text may hold undecodable bytes (surrogate escapes).
+            given = request.headers.get("Authorization", "").encode("utf-8", "surrogateescape")
+            if not hmac.compare_digest(given, f"Api-Key {self.token}".encode()):
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid Api-Key\n")
         return None
 
     def _infer(self, session: _Session, message: Any) -> dict[str, Any]:
         policy = session.policy
         if isinstance(message, dict) and set(message) == {"reset"}:
-            seed = int(message["reset"].get("seed", 0))
+            r = message["reset"]
+            seed = r.get("seed", policy.seed) if isinstance(r, dict) else None
+            if type(seed) is not int:
+                raise ValueError(f"reset: expected {{'reset': {{'seed': INT}}}}, got {message!r}")
             policy.reset("", "", seed)
             return {"reset": seed}
         obs = observation(message, self.inputs, policy, self.prompt)
@@ -230,7 +251,11 @@ class PolicyServer:
         # A session shares the weights and owns its episode state.
         session = _Session(copy.copy(self.policy))
         session.policy.reset("", "", self.policy.seed)
-        await ws.send(packb(self.meta))
+        loop = asyncio.get_running_loop()
+        try:
+            await ws.send(packb(self.meta))
+        except websockets.ConnectionClosed:
+            return
         while True:
             try:
                 data = await ws.recv()
@@ -245,7 +270,7 @@ class PolicyServer:
                 except Exception as e:
                     raise ValueError(f"not a msgpack message: {e}") from None
                 t = time.monotonic()
-                reply = await asyncio.to_thread(self._infer, session, message)
+                reply = await loop.run_in_executor(self._pool, self._infer, session, message)
                 reply["server_timing"] = {"infer_ms": (time.monotonic() - t) * 1000}
                 if session.prev_total_ms is not None:
                     reply["server_timing"]["prev_total_ms"] = session.prev_total_ms
@@ -253,7 +278,10 @@ class PolicyServer:
             except websockets.ConnectionClosed:
                 return
             except Exception as e:  # the reply says why; the connection stays usable
-                await ws.send(f"{type(e).__name__}: {e}")
+                try:
+                    await ws.send(f"{type(e).__name__}: {e}")
+                except websockets.ConnectionClosed:
+                    return
             session.prev_total_ms = (time.monotonic() - start) * 1000
 
     async def run(self, started: Callable[[int], None] | None = None) -> None:
@@ -290,6 +318,7 @@ class Background:
             ready.set()
 
         self._task: asyncio.Task[None] | None = None
+        failed: list[BaseException] = []
 
         def main() -> None:
             asyncio.set_event_loop(self._loop)
@@ -298,6 +327,9 @@ class Background:
                 self._loop.run_until_complete(self._task)
             except asyncio.CancelledError:
                 pass
+            except BaseException as e:  # e.g. the port is taken: say so to the caller
+                failed.append(e)
+                ready.set()
             finally:
                 self._loop.close()
 
@@ -305,6 +337,8 @@ class Background:
         self._thread.start()
         if not ready.wait(30):
             raise RuntimeError("the policy server did not start within 30 s")
+        if failed:
+            raise RuntimeError(f"the policy server did not start: {failed[0]}") from failed[0]
         self.uri = f"ws://{server.host}:{self.port}"
 
     def close(self) -> None:
@@ -323,12 +357,15 @@ class RemotePolicy:
     """A policy served by ``abot serve`` (abot inputs), as the simulation harness drives it:
     one chunk per ``execute`` steps, each row converted at the live state as in-process."""
 
-    def __init__(self, uri: str, token: str | None = None, execute: int = 8) -> None:
+    def __init__(
+        self, uri: str, token: str | None = None, execute: int = 8, timeout: float = 300.0
+    ) -> None:
         from websockets.sync.client import connect
 
         headers = {"Authorization": f"Api-Key {token}"} if token else None
         self._ws = connect(uri, compression=None, max_size=None, additional_headers=headers)
-        first = self._ws.recv()
+        self.timeout = timeout
+        first = self._ws.recv(timeout)
         if isinstance(first, str):
             raise RuntimeError(f"policy server: {first}")
         self.metadata: dict[str, Any] = unpackb(first)
@@ -341,7 +378,7 @@ class RemotePolicy:
 
     def _call(self, message: dict[str, Any]) -> dict[str, Any]:
         self._ws.send(packb(message))
-        reply = self._ws.recv()
+        reply = self._ws.recv(self.timeout)
         if isinstance(reply, str):
             raise RuntimeError(f"policy server: {reply}")
         out: dict[str, Any] = unpackb(reply)

@@ -248,11 +248,15 @@ def test_schedule_and_overrides():
     assert override(c, ["out=2024"]).out == "2024"  # text stays text
     for pair, why in (
         ("nope=1", "no setting nope; known: out, seed"),
+        ("lr=1e-4", "no setting lr; did you mean optim.lr? known:"),
+        ("optim.lr=.nan", "optim.lr = nan is not a finite number"),
+        ("optim.clip=.inf", "optim.clip = inf is not a finite number"),
+        ("data.image_size=-1", "data.image_size must be >= 0"),
         ("policy.nope=1", "no setting policy.nope"),
         ("policy=tiny", "no setting policy;"),
         ("x.lr=1", "x is not a section"),
         ("optim.lr", "expected KEY=VALUE"),
-        ("optim.lr=fast", "optim.lr = 'fast' is not a number"),
+        ("optim.lr=fast", "optim.lr = 'fast' is not a finite number"),
         ("optim.max_steps=3.5", "optim.max_steps = 3.5 is not an integer"),
         ("seed=true", "seed = True is not an integer"),  # not 1
         ("data.cameras=main,wrist", "is not a list of text or null"),  # not ('m', 'a', ...)
@@ -577,8 +581,11 @@ def test_a_saved_config_loads_back_unchanged(tmp_path):
         from_dict(TrainConfig, {"bogus": 1})
     with pytest.raises(ValueError, match="config: optim.max_steps = '3' is not an integer"):
         from_dict(TrainConfig, {"optim": {"max_steps": "3"}})
-    with pytest.raises(ValueError, match="config: optim must be a mapping"):
+    with pytest.raises(ValueError, match="config: optim is a section"):
         from_dict(TrainConfig, {"optim": 3})
+    # A flat config from before the sections says so.
+    with pytest.raises(ValueError, match="data is a section .* before its settings had sections"):
+        from_dict(TrainConfig, {"data": "runs/x/uniact", "lr": 1e-3})
     text = settings_help()
     assert "  optim.lr               0.0003\n" in text
     assert "  policy.cameras         ()  (read from the data)" in text

@@ -76,10 +76,14 @@ def test_bad_requests_get_a_reason_and_the_server_keeps_serving(ckpt):
             (packb(bad_state), "state: 39 finite values expected, got shape (7,)"),
             (packb(no_image), "observation lacks the images ['corner']"),
             (packb({**_obs(), "images": {"corner": np.zeros((4, 4, 3))}}), "uint8 pixels"),
+            (packb({"reset": 5}), "reset: expected {'reset': {'seed': INT}}"),
+            (packb({"reset": {"seed": "1"}}), "reset: expected"),
         ):
             ws.send(message)
             reply = ws.recv()
             assert isinstance(reply, str) and why in reply, reply
+        ws.send(packb({"reset": {}}))
+        assert unpackb(ws.recv())["reset"] == 0  # the server's --seed
         ws.send(packb(_obs()))
         assert unpackb(ws.recv())["actions"].shape == (16, 4)  # the connection still works
         ws.send(b"\x00" * (1 << 17))  # over the limit: this connection is closed ...
@@ -105,6 +109,8 @@ def test_a_token_turns_other_callers_away(ckpt):
         with urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/healthz", timeout=10) as r:
             assert r.status == 200  # health checks need no token
     assert server.host == "127.0.0.1"  # loopback unless told otherwise
+    with Background(server) as srv, pytest.raises(RuntimeError, match="did not start: .*"):
+        Background(PolicyServer(TrainedPolicy(ckpt, steps=2), port=srv.port))  # port taken
 
 
 def test_several_clients_at_once_each_get_their_own_session(ckpt):
@@ -158,6 +164,9 @@ def test_openpi_example_clients_keys_map_to_the_policy_inputs():
         observation({"images": {"cam_high": chw}}, "aloha", aloha_policy, "")
     with pytest.raises(ValueError, match="inputs must be one of"):
         PolicyServer(None, inputs="droid")  # type: ignore[arg-type]
+    other = SimpleNamespace(cfg=SimpleNamespace(cameras=("main", "side")))
+    with pytest.raises(ValueError, match=r"cameras \['side'\] have no key in openpi's libero"):
+        PolicyServer(other, inputs="libero")  # type: ignore[arg-type]
 
 
 def test_arrays_travel_in_openpi_layout():
@@ -172,6 +181,9 @@ def test_arrays_travel_in_openpi_layout():
         unpackb(packb({b"__ndarray__": True, b"data": b"123", b"dtype": "<f8", b"shape": [2]}))
     with pytest.raises(ValueError, match="refused"):
         unpackb(packb({b"__ndarray__": True, b"data": b"", b"dtype": "|O", b"shape": [0]}))
+    # A void scalar of a billion bytes from a 30-byte message: refused, never allocated.
+    with pytest.raises(ValueError, match="scalar of dtype"):
+        unpackb(packb({b"__npgeneric__": True, b"data": 10**9, b"dtype": "|V1"}))
 
 
 @pytest.mark.slow
@@ -201,7 +213,8 @@ def test_a_closed_loop_through_the_server_acts_as_in_process(ckpt, tmp_path):
             runs.append(np.concatenate(actions))
         remote.close()
         np.testing.assert_array_equal(runs[0], runs[1])
-        # The command: the harness through the server, against the same checkpoint in-process.
+        # The command path (the actions themselves are compared above): the harness through
+        # the server ends the episode as the same checkpoint in-process does.
         from abot.cli import main
 
         common = ["--suite", "metaworld", "--tasks", "reach-v3", "--episodes", "1", "--seed", "1"]
@@ -226,6 +239,5 @@ def test_a_closed_loop_through_the_server_acts_as_in_process(ckpt, tmp_path):
         == 0
     )
     rows = [json.loads((tmp_path / d / "results.jsonl").read_text()) for d in ("ws", "local")]
-    assert {k: rows[0][k] for k in ("steps", "success", "seed")} == {
-        k: rows[1][k] for k in ("steps", "success", "seed")
-    }
+    keys = ("steps", "success", "seed", "reason")
+    assert {k: rows[0][k] for k in keys} == {k: rows[1][k] for k in keys}

@@ -13,6 +13,7 @@ command takes overrides one way: ``--set section.key=value``, the value written 
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field, fields, is_dataclass
 from types import NoneType, UnionType
@@ -187,16 +188,25 @@ class TrainConfig:
                 raise ValueError(f"policy.{name} is read from {source}; leave it unset")
 
 
+def _where(cfg: Any) -> str:
+    """The section's prefix in messages (``image_size`` is in two of them)."""
+    sections = {"PolicyConfig": "policy.", "DataConfig": "data.", "OptimConfig": "optim."}
+    return sections.get(type(cfg).__name__, "log." if isinstance(cfg, LogConfig) else "")
+
+
 def _one_of(cfg: Any, **allowed: tuple[str, ...]) -> None:
     for name, choices in allowed.items():
         if getattr(cfg, name) not in choices:
-            raise ValueError(f"{name} must be one of {choices}, got {getattr(cfg, name)!r}")
+            raise ValueError(
+                f"{_where(cfg)}{name} must be one of {choices}, got {getattr(cfg, name)!r}"
+            )
 
 
 def _at_least(cfg: Any, low: float, *names: str) -> None:
     for name in names:
-        if getattr(cfg, name) < low:
-            raise ValueError(f"{name} must be >= {low}, got {getattr(cfg, name)}")
+        value = getattr(cfg, name)
+        if not value >= low:  # NaN fails too
+            raise ValueError(f"{_where(cfg)}{name} must be >= {low}, got {value}")
 
 
 RECIPES: dict[str, TrainConfig] = {
@@ -281,7 +291,8 @@ def override(cfg: C, pairs: list[str], flag: str = "--set") -> C:
                 raise ValueError(f"{flag} {pair!r}: {where} is not a section; {_keys(type(cfg))}")
             node = node[part]
         if leaf not in node or isinstance(node[leaf], dict):
-            raise ValueError(f"{flag} {pair!r}: no setting {key}; {_keys(type(cfg))}")
+            hint = _hint(type(cfg), leaf) if not path else _keys(type(cfg))
+            raise ValueError(f"{flag} {pair!r}: no setting {key}; {hint}")
         # Text settings take the text as given ("2024" is a folder name, not a number).
         node[leaf] = raw if isinstance(node[leaf], str) else parse_string(raw)
     return from_dict(type(cfg), values, flag)
@@ -297,9 +308,15 @@ def _check(cls: type, values: Any, origin: str, prefix: str) -> None:
     for key, value in values.items():
         name = prefix + key
         if key not in known:
-            raise ValueError(f"{origin}: no setting {name}; {_keys(cls, prefix)}")
+            raise ValueError(f"{origin}: no setting {name}; {_hint(cls, key, prefix)}")
         kinds = _kinds(hints[key])
         if len(kinds) == 1 and is_dataclass(kinds[0]):
+            if not isinstance(value, dict):
+                keys = ", ".join(f.name for f in fields(kinds[0]))
+                raise ValueError(
+                    f"{origin}: {name} is a section ({keys}), got {value!r} (a config saved "
+                    "by abot before its settings had sections?)"
+                )
             _check(kinds[0], value, origin, name + ".")  # type: ignore[arg-type]
             continue
         if not any(_fits(value, kind) for kind in kinds):
@@ -319,7 +336,9 @@ def _fits(value: Any, kind: Any) -> bool:
     if typing.get_origin(kind) is tuple:
         return isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)
     if kind is float:
-        return type(value) in (int, float) or (type(value) is str and _is_float(value))
+        if type(value) is str and _is_float(value):
+            value = float(value)
+        return type(value) in (int, float) and math.isfinite(value)
     return type(value) is kind
 
 
@@ -335,9 +354,14 @@ def _is_float(text: str) -> bool:
 def _name(kind: Any) -> str:
     if typing.get_origin(kind) is tuple:
         return "a list of text"
-    return {"int": "an integer", "float": "a number", "bool": "true or false"}.get(
+    return {"int": "an integer", "float": "a finite number", "bool": "true or false"}.get(
         kind.__name__, "text"
     )
+
+
+def _hint(cls: type, key: str, prefix: str = "") -> str:
+    near = [n for n, _ in settings(cls, prefix) if n.endswith("." + key)]
+    return (f"did you mean {' or '.join(near)}? " if near else "") + _keys(cls, prefix)
 
 
 def _keys(cls: type, prefix: str = "") -> str:

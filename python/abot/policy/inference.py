@@ -69,6 +69,9 @@ class TrainedPolicy:
         embodiments = [d.get("embodiment", "") for d in meta["datasets"]]
         name = dataset or names[0]
         if name not in names and name in embodiments:
+            if embodiments.count(name) > 1:
+                same = [n for n, e in zip(names, embodiments, strict=True) if e == name]
+                raise ValueError(f"embodiment {name!r} is several datasets {same}: name one")
             name = names[embodiments.index(name)]
         if name not in names:
             raise ValueError(

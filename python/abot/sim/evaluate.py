@@ -150,6 +150,7 @@ def run_episode(
     result: dict[str, Any] = {"task": task, "episode": index, "seed": seed}
     t0 = time.perf_counter()
     steps, success, reason = 0, False, ""
+    policy: Policy | None = None
     try:
         policy = make_policy()
         policy.reset(task, env.instruction, seed)
@@ -184,6 +185,9 @@ def run_episode(
     finally:
         if renderer is not None:
             renderer.close()
+        close = getattr(policy, "close", None)  # a remote policy's connection
+        if callable(close):
+            close()
     if not success and not reason:
         reason = f"not solved in {env.max_steps} steps"
     result.update(
