@@ -383,19 +383,26 @@ def test_sft_starts_from_a_checkpoint(mw_uniact, tmp_path):
 
 @pytest.mark.slow
 def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
+    """Two ranks, two micro-batches per optimiser step: the first accumulates without a
+    gradient all-reduce (DDP's no_sync, counted), the second syncs."""
     out = tmp_path / "run"
     script = tmp_path / "ddp.py"
     script.write_text(
         "import sys, torch\n"
         "from safetensors.torch import save_file\n"
         "from abot.policy.config import TrainConfig, override\nfrom abot.policy.train import run\n"
+        "DDP = torch.nn.parallel.DistributedDataParallel\n"
+        "inner, no_sync = [], DDP.no_sync\n"
+        "DDP.no_sync = lambda self: inner.append(1) or no_sync(self)\n"
         f"cfg = override(TrainConfig(), ['data.path={mw_uniact}', 'out={out}', "
         "'policy.size=tiny', 'data.batch_size=4', 'optim.max_steps=3', 'policy.k_draws=1', "
-        "'log.val_every=100', 'log.ckpt_every=100', 'log.progress=false'])\n"
+        "'optim.accumulate=2', 'log.val_every=100', 'log.ckpt_every=100', "
+        "'log.progress=false'])\n"
         "ckpt, model = run(cfg)\n"
         "rank = torch.distributed.get_rank()\n"
         "save_file({k: v.contiguous() for k, v in model.state_dict().items()},"
         " f'{cfg.out}/rank{rank}.safetensors')\n"
+        "open(f'{cfg.out}/inner{rank}', 'w').write(str(len(inner)))\n"
     )
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(
@@ -418,6 +425,7 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
 
     r0, r1 = load_file(str(out / "rank0.safetensors")), load_file(str(out / "rank1.safetensors"))
     assert r0.keys() == r1.keys() and all(torch.equal(r0[k], r1[k]) for k in r0)
+    assert [(out / f"inner{r}").read_text() for r in (0, 1)] == ["3", "3"]  # one per step
     saved = _weights(latest_checkpoint(out))
     assert all(torch.equal(saved[k], r0[k]) for k in r0)
     assert json.loads((latest_checkpoint(out) / "state.json").read_text())["step"] == 3
@@ -613,3 +621,79 @@ def test_bad_settings_are_refused_before_any_data_is_read(tmp_path, capsys):
     )
     assert main(["train", "--config", str(path)]) == 2
     assert "no-such-dataset" in capsys.readouterr().err  # it got as far as the data
+
+
+def _grads(policy, batch, checkpointing):
+    policy.set_grad_checkpointing(checkpointing)
+    policy.zero_grad(set_to_none=True)
+    torch.manual_seed(0)  # dropout
+    loss = policy(batch, torch.Generator().manual_seed(1))["loss"]
+    loss.backward()
+    return loss.detach(), {
+        n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None
+    }
+
+
+def test_activation_checkpointing_gives_the_same_gradients(tmp_path):
+    """Recomputing the DiT blocks' and the VLM's activations in the backward pass changes
+    memory, not the gradients (dropout included: checkpointing replays the RNG)."""
+    pytest.importorskip("transformers")
+    from vlm_fixture import tiny_qwen3_vl
+
+    from abot.policy.model import AMLPolicy
+
+    folder = tiny_qwen3_vl(tmp_path / "qwen")
+    cfg = PolicyConfig(
+        size="tiny", features=f"vlm:{folder}", cameras=("main",), action_queries=4, dropout=0.1
+    )
+    policy = AMLPolicy(cfg).train()
+    with torch.no_grad():  # the zero-initialised output layers would pass no gradient
+        for p in policy.parameters():
+            if not p.abs().sum():
+                p.normal_(0, 0.02)
+    batch = _batch(b=2, size=64)
+    batch["action"] = torch.randn(2, 16, 14)
+    batch["action_mask"] = torch.ones(2, 16, 14, dtype=torch.bool)
+    loss, plain = _grads(policy, batch, False)
+    loss_ckpt, ckpt = _grads(policy, batch, True)
+    assert policy.features.vlm.is_gradient_checkpointing and policy.flow.model.grad_checkpointing
+    assert torch.equal(loss, loss_ckpt) and plain.keys() == ckpt.keys()
+    assert any("vlm" in n for n in plain) and any("blocks" in n for n in plain)
+    for name, g in plain.items():  # the same operations, recomputed: equal to rounding
+        torch.testing.assert_close(ckpt[name], g, rtol=1e-5, atol=1e-7, msg=name)
+    policy.set_grad_checkpointing(False)
+    assert not policy.features.vlm.is_gradient_checkpointing
+
+
+def test_gradient_accumulation_matches_one_large_batch(mw_uniact, tmp_path):
+    """Two micro-batches of 4 per optimiser step are one step on the same 8 samples: the same
+    loss, pre-clip gradient norm and weights, and the schedule counts optimiser steps."""
+    runs = {}
+    for name, pairs in (
+        ("one", ["data.batch_size=8"]),
+        ("two", ["data.batch_size=4", "optim.accumulate=2"]),
+    ):
+        ckpt = train(
+            _cfg(
+                mw_uniact,
+                tmp_path / name,
+                "policy.head=mlp",  # a deterministic loss: no noise or time draws
+                "optim.max_steps=3",
+                "optim.ema=0",
+                "log.val_every=100",
+                *pairs,
+            )
+        )
+        rows = [
+            json.loads(x) for x in (tmp_path / name / "metrics.jsonl").read_text().split("\n") if x
+        ]
+        runs[name] = ([r for r in rows if "loss" in r], _weights(ckpt))
+    (one, w1), (two, w2) = runs["one"], runs["two"]
+    assert [r["step"] for r in two] == [1, 2, 3] and [r["lr"] for r in two] == [
+        r["lr"] for r in one
+    ]
+    for a, b in zip(one, two, strict=True):
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-5)
+        assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-4)
+    for k in w1:
+        torch.testing.assert_close(w2[k], w1[k], rtol=1e-4, atol=1e-6, msg=k)

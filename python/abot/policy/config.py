@@ -142,9 +142,13 @@ class OptimConfig:
     clip: float = 1.0
     ema: float = 0.0  # decay; 0 off
     action_noise: float = 0.0  # std of noise added to the normalised target chunk (SFT)
+    # Micro-batches per optimiser step: the global batch is data.batch_size x accumulate x
+    # ranks; max_steps, warmup and the schedule count optimiser steps.
+    accumulate: int = 1
+    grad_checkpointing: bool = False  # recompute the DiT blocks' and the VLM's activations
 
     def __post_init__(self) -> None:
-        _at_least(self, 1, "max_steps")
+        _at_least(self, 1, "max_steps", "accumulate")
         _at_least(self, 0, "warmup", "lr", "min_lr", "weight_decay", "action_noise")
         if self.clip <= 0:
             raise ValueError(f"clip must be > 0, got {self.clip}")

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from abot.policy.config import SIZES
 from abot_core.codec import UNIFIED_DIM
@@ -147,6 +148,8 @@ class ActionExpert(nn.Module):
         for layer in (ada_out, self.out):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
+        # Recompute each block's activations in the backward pass instead of keeping them.
+        self.grad_checkpointing = False
 
     def forward(
         self,
@@ -176,7 +179,10 @@ class ActionExpert(nn.Module):
         )  # (B, 1 + F + H, W)
         pad = None if cond_mask is None else ~cond_mask.bool()
         for block in self.blocks:
-            tokens = block(tokens, t, cond, pad)
+            if self.grad_checkpointing and torch.is_grad_enabled():
+                tokens = checkpoint(block, tokens, t, cond, pad, use_reentrant=False)
+            else:
+                tokens = block(tokens, t, cond, pad)
         shift, scale = self.ada_out(t)[:, None].chunk(2, dim=-1)
         x = self.norm(tokens[:, -h:]) * (1 + scale) + shift
         return self.out(x)

@@ -102,6 +102,19 @@ class AMLPolicy(nn.Module):
             self.mlp = MLPHead(self.features.dim, cfg.horizon, state_dim=dit.state_dim)
         self.null_state = nn.Parameter(torch.zeros(dit.state_dim)) if cfg.state_dropout else None
 
+    def set_grad_checkpointing(self, on: bool) -> None:
+        """Activation checkpointing in the action expert's blocks and the VLM's layers: their
+        activations are recomputed in the backward pass instead of kept (less memory, about
+        one more forward's time)."""
+        if self.flow is not None and isinstance(self.flow.model, ActionExpert):
+            self.flow.model.grad_checkpointing = on
+        vlm = getattr(self.features, "vlm", None)
+        if vlm is not None:
+            if on:
+                vlm.gradient_checkpointing_enable({"use_reentrant": False})
+            else:
+                vlm.gradient_checkpointing_disable()
+
     def save_pretrained(
         self,
         folder: str | Path,

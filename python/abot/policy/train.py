@@ -17,6 +17,7 @@ dataset and embodiment on held-out episodes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -206,26 +207,49 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     # on the device: reading it every step would synchronise a GPU).
     clipped: torch.Tensor | int = 0
     since = 0
+    model.set_grad_checkpointing(cfg.optim.grad_checkpointing)
     model.train()
     last = resume
+    accumulate, pending = cfg.optim.accumulate, []
     while step < cfg.optim.max_steps:
         for batch in loader:
             if step >= cfg.optim.max_steps:
                 break
+            pending.append(batch)
+            if len(pending) < accumulate:
+                continue
+            micro, pending = pending, []
             for g in opt.param_groups:
                 g["lr"] = lr_at(cfg.optim, step)
-            if cfg.optim.action_noise > 0:
-                noise = torch.randn(batch[ACTION].shape, generator=gen) * cfg.optim.action_noise
-                batch[ACTION] = batch[ACTION] + noise * batch[ACTION_MASK]
-            fast_targets, cut = None, 0
-            if tokenizer is not None:
-                seqs = tokenizer.encode(batch[ACTION].double().numpy())
-                cut = sum(len(t) > pcfg.fast_len for t in seqs)
-                fast_targets = model.fast.targets(seqs)  # type: ignore[union-attr]
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
-                losses = ddp(batch, gen, fast_targets)
             opt.zero_grad(set_to_none=True)
-            losses["loss"].backward()
+            # Each micro-batch weighs its share of the step's valid action entries, so the
+            # step's loss is the masked mean over all its samples, as one batch of them (the
+            # FAST head's token mean is weighted the same way, which is close, not exact).
+            counts = [float(b[ACTION_MASK].sum()) for b in micro]
+            losses: dict[str, torch.Tensor] = {}
+            cut = 0
+            for i, batch in enumerate(micro):
+                if cfg.optim.action_noise > 0:
+                    noise = torch.randn(batch[ACTION].shape, generator=gen)
+                    batch[ACTION] = (
+                        batch[ACTION] + noise * cfg.optim.action_noise * batch[ACTION_MASK]
+                    )
+                fast_targets = None
+                if tokenizer is not None:
+                    seqs = tokenizer.encode(batch[ACTION].double().numpy())
+                    cut += sum(len(t) > pcfg.fast_len for t in seqs)
+                    fast_targets = model.fast.targets(seqs)  # type: ignore[union-attr]
+                weight = counts[i] / max(sum(counts), 1.0) if accumulate > 1 else 1.0
+                # Gradients are averaged over the ranks once per optimiser step, on its last
+                # micro-batch; the others only accumulate locally.
+                inner = i < accumulate - 1 and isinstance(ddp, nn.parallel.DistributedDataParallel)
+                with ddp.no_sync() if inner else contextlib.nullcontext():  # type: ignore[operator]
+                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
+                        out_losses = ddp(batch, gen, fast_targets)
+                    (out_losses["loss"] * weight).backward()
+                for k, v in out_losses.items():
+                    losses[k] = losses.get(k, 0) + v.detach() * weight
+                seen += len(batch[ACTION]) * world
             gnorm = nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip)
             clipped, since = clipped + (gnorm > cfg.optim.clip), since + 1
             opt.step()
@@ -235,7 +259,6 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                     if copied[0]:
                         torch._foreach_copy_(copied[0], copied[1])
             step += 1
-            seen += len(batch[ACTION]) * world
             if bar is not None:
                 bar.update(1)
             if metrics is not None and (
