@@ -194,8 +194,7 @@ class TrainConfig:
 
 def _where(cfg: Any) -> str:
     """The section's prefix in messages (``image_size`` is in two of them)."""
-    sections = {"PolicyConfig": "policy.", "DataConfig": "data.", "OptimConfig": "optim."}
-    return sections.get(type(cfg).__name__, "log." if isinstance(cfg, LogConfig) else "")
+    return _SECTIONS.get(type(cfg), "")
 
 
 def _one_of(cfg: Any, **allowed: tuple[str, ...]) -> None:
@@ -212,6 +211,13 @@ def _at_least(cfg: Any, low: float, *names: str) -> None:
         if not value >= low:  # NaN fails too
             raise ValueError(f"{_where(cfg)}{name} must be >= {low}, got {value}")
 
+
+_SECTIONS: dict[type, str] = {
+    PolicyConfig: "policy.",
+    DataConfig: "data.",
+    OptimConfig: "optim.",
+    LogConfig: "log.",
+}
 
 RECIPES: dict[str, TrainConfig] = {
     "default": TrainConfig(),

@@ -225,7 +225,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             # Each micro-batch weighs its share of the step's valid action entries, so the
             # step's loss is the masked mean over all its samples, as one batch of them (the
             # FAST head's token mean is weighted the same way, which is close, not exact).
-            counts = [float(b[ACTION_MASK].sum()) for b in micro]
+            counts = [float(b[ACTION_MASK].sum()) for b in micro] if accumulate > 1 else [1.0]
             losses: dict[str, torch.Tensor] = {}
             cut = 0
             for i, batch in enumerate(micro):
@@ -239,7 +239,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                     seqs = tokenizer.encode(batch[ACTION].double().numpy())
                     cut += sum(len(t) > pcfg.fast_len for t in seqs)
                     fast_targets = model.fast.targets(seqs)  # type: ignore[union-attr]
-                weight = counts[i] / max(sum(counts), 1.0) if accumulate > 1 else 1.0
+                weight = counts[i] / max(sum(counts), 1.0)
                 # Gradients are averaged over the ranks once per optimiser step, on its last
                 # micro-batch; the others only accumulate locally.
                 inner = i < accumulate - 1 and isinstance(ddp, nn.parallel.DistributedDataParallel)
