@@ -169,6 +169,13 @@ def _sim_eval(args: argparse.Namespace) -> int:
     from abot.sim.evaluate import EvalConfig, evaluate
     from abot.sim.suites import EVAL, RECORD, get_suite
 
+    if args.perturbation:
+        if args.suite != "libero":
+            raise ValueError(f"--perturbation: only the libero suite has them, not {args.suite}")
+        from abot.sim import libero_suite
+
+        base = args.tasks or get_suite("libero").default_tasks
+        args.tasks = [libero_suite.perturbed(t, args.perturbation) for t in base]
     if args.policy.startswith(("ws://", "wss://")):
         _remote_eval(args)
         return 0
@@ -329,7 +336,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     evp = sub.add_parser("eval", help="validation MAE and closed-loop success of a checkpoint")
     evp.add_argument("checkpoint", help="a checkpoint folder or a training run folder")
-    evp.add_argument("--suite", choices=["metaworld", "aloha"], help="also run closed loop")
+    evp.add_argument(
+        "--suite", choices=["metaworld", "aloha", "libero"], help="also run closed loop"
+    )
     evp.add_argument("--tasks", nargs="*")
     evp.add_argument("--episodes", type=int, default=10)
     evp.add_argument("--steps", type=int, default=None, help="Euler steps (default: trained)")
@@ -394,8 +403,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     sim = sub.add_parser("sim", help="simulated sources and closed-loop evaluation")
     simsub = sim.add_subparsers(dest="sim_command", required=True)
     rec = simsub.add_parser("record", help="scripted experts -> a LeRobot v3.0 dataset")
-    rec.add_argument("--suite", required=True, choices=["metaworld", "aloha"])
-    rec.add_argument("--tasks", nargs="*", help="default: MetaWorld's MT10 / both ALOHA tasks")
+    rec.add_argument("--suite", required=True, choices=["metaworld", "aloha", "libero"])
+    rec.add_argument(
+        "--tasks",
+        nargs="*",
+        help="default: MetaWorld's MT10 / both ALOHA tasks / LIBERO's scripted tasks",
+    )
     rec.add_argument("--episodes", type=int, default=10, help="per task")
     rec.add_argument("--cameras", nargs="*", help="default: the suite's first (corner / top)")
     rec.add_argument("--size", type=int, default=128)
@@ -414,8 +427,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ev.add_argument("--token", help="the shared token of a policy server (ws://)")
     ev.add_argument("--steps", type=int, default=None, help="Euler steps of a checkpoint")
-    ev.add_argument("--suite", required=True, choices=["metaworld", "aloha"])
+    ev.add_argument("--suite", required=True, choices=["metaworld", "aloha", "libero"])
     ev.add_argument("--tasks", nargs="*")
+    ev.add_argument(
+        "--perturbation",
+        choices=["language", "objects", "positions", "task"],
+        help="libero: the same tasks in the package's perturbed variant of their suite",
+    )
     ev.add_argument("--episodes", type=int, default=10, help="per task")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--execute", type=int, default=8, help="actions run per chunk (k)")

@@ -118,7 +118,7 @@ class EvalConfig:
     seed: int = 0
     execute: int = 8  # actions executed per chunk before re-planning
     time_limit: float = 300.0  # wall-clock seconds per episode
-    cameras: tuple[str, ...] = ()
+    cameras: tuple[str, ...] = ()  # image keys the policy reads (the dataset's camera names)
     size: int = 128
     videos: int = 0  # GIFs of the first rollouts per task
     # Evaluation seeds come from their own stream, disjoint from recording; replaying a
@@ -141,10 +141,13 @@ def run_episode(
 
     suite = get_suite(cfg.suite)
     seed = episode_seed(cfg.seed, cfg.purpose, task, index)
-    env = suite.make(task, seed)
+    # A replay needs the recorded scene; evaluation starts from the shipped init states.
+    shipped = suite.init_states and cfg.purpose == EVAL
+    env = suite.make(task, seed, index) if shipped else suite.make(task, seed)
     state = env.reset()
     record_video = out is not None and index < cfg.videos
-    cams = list(cfg.cameras) or ([suite.cameras[0]] if record_video else [])
+    first = suite.camera_keys.get(suite.cameras[0], suite.cameras[0])
+    cams = list(cfg.cameras) or ([first] if record_video else [])
     renderer = Renderer(suite.physics(env)[0], cfg.size) if cams else None
     frames: list[np.ndarray] = []
     result: dict[str, Any] = {"task": task, "episode": index, "seed": seed}
@@ -161,7 +164,7 @@ def run_episode(
             obs: dict[str, Any] = {"state": state, "instruction": env.instruction, "env": env}
             if renderer is not None:
                 data = suite.physics(env)[1]
-                obs["images"] = {c: renderer.render(data, c) for c in cams}
+                obs["images"] = {c: renderer.render(data, suite.camera(c)) for c in cams}
                 if record_video:
                     frames.append(obs["images"][cams[0]])
             try:

@@ -40,6 +40,7 @@ class Episode:
     actions: np.ndarray  # (T, action_dim)
     success: np.ndarray  # (T,) bool: solved at or before this step
     images: dict[str, np.ndarray]  # camera -> (T, size, size, 3) uint8
+    instruction: str
 
     @property
     def solved(self) -> bool:
@@ -107,6 +108,7 @@ def rollout(
         np.array(actions),
         np.array(success),
         {c: np.array(v) for c, v in frames.items()},
+        env.instruction,
     )
 
 
@@ -219,17 +221,16 @@ def _write(root: Path, suite: Any, episodes: list[Episode], cameras: list[str], 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from abot.data.lerobot_io import quiet_writer
-    from abot.sim import aloha_suite, metaworld_suite
 
-    instructions = {**metaworld_suite.INSTRUCTIONS, **aloha_suite.INSTRUCTIONS}
     datasets.disable_progress_bars()
+    keys = {c: f"observation.images.{suite.camera_keys.get(c, c)}" for c in cameras}
     features: dict[str, Any] = {
         "observation.state": {"dtype": "float64", "shape": (suite.state_dim,), "names": None},
         "action": {"dtype": "float64", "shape": (suite.action_dim,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
     }
     for c in cameras:
-        features[f"observation.images.{c}"] = {
+        features[keys[c]] = {
             "dtype": "image",
             "shape": (size, size, 3),
             "names": ["height", "width", "channel"],
@@ -249,10 +250,10 @@ def _write(root: Path, suite: Any, episodes: list[Episode], cameras: list[str], 
                 "observation.state": e.states[t],
                 "action": e.actions[t],
                 "next.success": np.array([e.success[t]]),
-                "task": instructions[e.task],
+                "task": e.instruction,
             }
             for c in cameras:
-                frame[f"observation.images.{c}"] = e.images[c][t]
+                frame[keys[c]] = e.images[c][t]
             ds.add_frame(frame)
         with quiet_writer():
             ds.save_episode()

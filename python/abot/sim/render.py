@@ -10,6 +10,9 @@ import numpy as np
 BACKENDS = ("egl", "osmesa", "glfw")
 # MetaWorld's corner cameras render upside down; flipped on both axes.
 _FLIPPED = {"corner", "corner2", "corner3", "corner4"}
+# LIBERO's images as its published datasets store them: robosuite's (upside-down) frame rotated
+# by 180 degrees, i.e. the camera's image mirrored left-right.
+_MIRRORED = {"agentview", "robot0_eye_in_hand"}
 
 
 def _hint(why: str) -> str:
@@ -55,7 +58,9 @@ class Renderer:
         for f in self._flags:
             self._r.scene.flags[f] = False
         img = self._r.render()
-        return img[::-1, ::-1].copy() if camera in _FLIPPED else img
+        if camera in _FLIPPED:
+            return img[::-1, ::-1].copy()
+        return img[:, ::-1].copy() if camera in _MIRRORED else img
 
     def close(self) -> None:
         self._r.close()

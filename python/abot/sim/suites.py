@@ -13,7 +13,7 @@ import os
 import sys
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from typing import Any
 
@@ -34,11 +34,19 @@ class Suite:
     preset: str  # the source preset in abot/data/presets
     state_dim: int
     action_dim: int
-    make: Callable[[str, int], Any]
+    make: Callable[..., Any]  # (task, seed) -> env; with init_states also (task, seed, index)
     physics: Callable[[Any], tuple[Any, Any]]  # env -> (mujoco model, data)
     # Action dims that recording noise perturbs (``record(noise=...)``): relative motions a
     # state-feedback expert corrects; none where the expert does not relabel perturbed states.
     noise_dims: tuple[int, ...] = ()
+    # Dataset key of each camera where it differs (``observation.images.<key>``).
+    camera_keys: dict[str, str] = field(default_factory=dict)
+    # Evaluation episode i starts from the task's shipped init state i: ``make(task, seed, i)``.
+    init_states: bool = False
+
+    def camera(self, key: str) -> str:
+        """The simulator camera recorded under dataset key ``key``."""
+        return next((c for c, k in self.camera_keys.items() if k == key), key)
 
 
 def _metaworld() -> Suite:
@@ -76,11 +84,36 @@ def _aloha() -> Suite:
     )
 
 
-SUITES: dict[str, Callable[[], Suite]] = {"metaworld": _metaworld, "aloha": _aloha}
+def _libero() -> Suite:
+    from abot.sim import libero_suite as lb
+
+    lb.require()
+    return Suite(
+        name="libero",
+        fps=lb.FPS,
+        tasks=lb.task_names(),
+        default_tasks=lb.SCRIPTED,
+        cameras=lb.CAMERAS,
+        preset="libero",
+        state_dim=8,
+        action_dim=7,
+        make=lb.LiberoEnv,
+        physics=lambda env: env.physics,
+        noise_dims=(0, 1, 2),
+        camera_keys=lb.CAMERA_KEYS,
+        init_states=True,
+    )
+
+
+SUITES: dict[str, Callable[[], Suite]] = {
+    "metaworld": _metaworld,
+    "aloha": _aloha,
+    "libero": _libero,
+}
 
 
 def get_suite(name: str) -> Suite:
-    """The suite called ``name`` (``metaworld`` or ``aloha``)."""
+    """The suite called ``name`` (``metaworld``, ``aloha`` or ``libero``)."""
     if name not in SUITES:
         raise ValueError(f"unknown suite {name!r}; suites: {', '.join(SUITES)}")
     return SUITES[name]()
