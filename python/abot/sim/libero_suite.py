@@ -168,6 +168,30 @@ def goal_placements(bddl_text: str) -> list[tuple[str, str]]:
     return [(c[1], c[2]) for c in clauses]
 
 
+_ENV: dict[str, Any] = {}
+
+
+def _control_env(bddl: str) -> Any:
+    """The process's robosuite env of ``bddl``, kept for its next episode: building one takes
+    about 5 s, a reset 0.7 s (episodes of one task run back to back in a worker)."""
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    if bddl not in _ENV:
+        for old in _ENV.values():
+            old.close()
+        _ENV.clear()
+        # Rendering goes through abot.sim.render on the MuJoCo model, so robosuite's own
+        # renderer is never built (creation and stepping are faster without it).
+        with contextlib.redirect_stdout(io.StringIO()):
+            _ENV[bddl] = ControlEnv(
+                bddl_file_name=bddl,
+                has_offscreen_renderer=False,
+                use_camera_obs=False,
+                hard_reset=False,
+            )
+    return _ENV[bddl]
+
+
 @dataclass
 class LiberoEnv:
     """One LIBERO task, from a shipped init state or a placement drawn from ``seed``."""
@@ -179,7 +203,6 @@ class LiberoEnv:
 
     def __post_init__(self) -> None:
         from libero.libero import get_libero_path
-        from libero.libero.envs.env_wrapper import ControlEnv
 
         bench, index = _lookup(self.task)
         b = _benchmarks()[bench]
@@ -192,15 +215,7 @@ class LiberoEnv:
         if self.init_state is not None:
             states = b.get_task_init_states(index)
             self._init = states[self.init_state % len(states)]
-        # Rendering goes through abot.sim.render on the MuJoCo model, so robosuite's own
-        # renderer is never built (env creation and stepping are faster without it).
-        with contextlib.redirect_stdout(io.StringIO()):
-            self.env = ControlEnv(
-                bddl_file_name=self.bddl,
-                has_offscreen_renderer=False,
-                use_camera_obs=False,
-                hard_reset=False,
-            )
+        self.env = _control_env(self.bddl)
 
     def reset(self) -> np.ndarray:
         self.env.seed(self.seed)
