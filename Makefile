@@ -35,11 +35,12 @@ $(SYSTEM): | $(PY)
 	    $(SUDO) apt-get install -y -q --no-install-recommends $(FFMPEG_LIBS); }
 	touch $@
 
-$(DEPS): requirements.txt $(SYSTEM) | $(PY)
+$(DEPS): requirements.txt requirements-libero.txt $(SYSTEM) | $(PY)
 	$(PY) -m pip install -q --no-cache-dir --upgrade pip
 	$(PY) -m pip install -q --no-cache-dir -r requirements.txt
 	# openpi's own client, for the server's wire test; it pins numpy < 2, which it does not need
 	$(PY) -m pip install -q --no-cache-dir --no-deps openpi-client==0.1.2
+	$(PY) -m pip install -q --no-cache-dir --no-deps -r requirements-libero.txt
 	touch $@
 
 $(BUILD): $(DEPS) $(RUST_SRC)

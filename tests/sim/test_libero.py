@@ -58,14 +58,19 @@ def test_tasks_goals_and_perturbed_variants():
     for p in lb.PERTURBATIONS:
         t = lb.perturbed(BOWL_TASK, p)
         assert t.startswith("libero_goal_") and t in suite.tasks
+    # The language and task variants bring their own instruction; the others keep LIBERO's.
+    said = {p: lb.instruction(lb.perturbed(BOWL_TASK, p)) for p in lb.PERTURBATIONS}
+    assert said["positions"] == said["objects"] == "put the bowl on the plate"
+    assert said["language"] != "put the bowl on the plate" != said["task"]
     with pytest.raises(ValueError, match="perturbation 'lighting'"):
         lb.perturbed(BOWL_TASK, "lighting")
     with pytest.raises(ValueError, match="unknown LIBERO task 'libero_goal/fly'"):
         lb.LiberoEnv("libero_goal/fly", 0)
-    with pytest.raises(ValueError, match="no scripted expert"):
-        env = lb.LiberoEnv("libero_goal/turn_on_the_stove", 0)
-        env.reset()
-        env.expert()
+    assert lb.goal_placements(lb._bddl("libero_goal/turn_on_the_stove")[1]) == []
+    assert lb.goal_placements(lb._bddl(lb.SCRIPTED[-1])[1]) == [
+        ("cream_cheese_1", "basket_1_contain_region"),
+        ("butter_1", "basket_1_contain_region"),
+    ]
 
 
 @pytest.mark.slow
