@@ -1,6 +1,7 @@
 """Simulation throughput: env steps/s of the scripted experts while recording (without and with
-one 128x128 camera), and of closed-loop evaluation with a policy in the loop (the expert routed
-through to_unified -> from_unified), one process each.
+one 128x128 camera: MetaWorld's corner, ALOHA's top, LIBERO's agentview), and of closed-loop
+evaluation with a policy in the loop (the expert routed through to_unified -> from_unified), one
+process each.
 
     .venv/bin/python benches/bench_sim.py
 """
@@ -43,9 +44,12 @@ def expert_steps_per_s(suite_name: str, task: str, episodes: int, size: int | No
 
 
 def build_seconds(suite_name: str, task: str, n: int = 3) -> float:
+    from abot.sim import libero_suite
+
     suite = get_suite(suite_name)
     t0 = time.perf_counter()
     for i in range(n):
+        libero_suite._ENV.clear()  # LIBERO keeps its env for the next episode; time a build
         suite.make(task, i).reset()
     return (time.perf_counter() - t0) / n
 
@@ -63,7 +67,11 @@ def eval_steps_per_s(suite_name: str, task: str, episodes: int) -> float:
 
 def main() -> None:
     rows = []
-    for suite, task, n in (("metaworld", "push-v3", 10), ("aloha", "transfer-cube", 3)):
+    for suite, task, n in (
+        ("metaworld", "push-v3", 10),
+        ("aloha", "transfer-cube", 3),
+        ("libero", "libero_object/pick_up_the_alphabet_soup_and_place_it_in_the_basket", 3),
+    ):
         bare = expert_steps_per_s(suite, task, n, None)
         cam = expert_steps_per_s(suite, task, n, 128)
         loop = eval_steps_per_s(suite, task, n)

@@ -150,9 +150,15 @@ def test_rendered_frames_are_robosuites_rotated_by_180_degrees():
             ours = r.render(env.physics[1], cam).astype(float)
             raw = obs[f"{cam}_image"].astype(float)
             # Shadows and anti-aliasing differ; the orientation must be unmistakable.
-            err = {k: np.abs(ours - v).mean() for k, v in {
-                "rot180": raw[::-1, ::-1], "raw": raw, "vflip": raw[::-1], "hflip": raw[:, ::-1]
-            }.items()}
+            err = {
+                k: np.abs(ours - v).mean()
+                for k, v in {
+                    "rot180": raw[::-1, ::-1],
+                    "raw": raw,
+                    "vflip": raw[::-1],
+                    "hflip": raw[:, ::-1],
+                }.items()
+            }
             assert min(err, key=err.__getitem__) == "rot180", (cam, err)
             assert err["rot180"] < 0.5 * min(v for k, v in err.items() if k != "rot180"), err
         r.close()
