@@ -29,6 +29,56 @@ def latest_checkpoint(out: str | Path) -> Path | None:
     return found[-1].parent if found else None
 
 
+def _finish(
+    out: Path, tmp: Path, final: Path, step: int, loader: Any, cfg: TrainConfig, keep: int
+) -> Path:
+    if (out / "fast_tokenizer").is_dir():
+        shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
+    state = {"step": step, "train": to_dict(cfg), "sampler": loader.state_dict()}
+    (tmp / "state.json").write_text(json.dumps(state, indent=1))
+    os.replace(tmp, final)
+    done = sorted((out / CHECKPOINTS).glob("step_???????"))
+    for old in done[:-keep]:
+        shutil.rmtree(old)
+    return final
+
+
+def save_sharded_checkpoint(
+    out: Path,
+    step: int,
+    model: AMLPolicy,
+    ema: dict[str, torch.Tensor] | None,
+    opt: torch.optim.Optimizer,
+    data: Data,
+    loader: Any,
+    gen: torch.Generator,
+    cfg: TrainConfig,
+    keep: int,
+) -> Path:
+    """:func:`save_checkpoint` of an FSDP run (every rank calls it): the sharded weights,
+    optimiser state and EMA with each rank's random states (``parallel.save_sharded``), and the
+    gathered weights and EMA as a saved policy, so inference needs no process group."""
+    from abot.policy import parallel
+
+    rank = torch.distributed.get_rank()
+    final = out / CHECKPOINTS / f"step_{step:07d}"
+    tmp = final.with_name(final.name + ".partial")
+    if rank == 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    torch.distributed.barrier()
+    rng = {"torch_rng": torch.get_rng_state(), "generator": gen.get_state()}
+    parallel.save_sharded(tmp, model, opt, ema, rng)
+    weights = parallel.full_state(model)
+    averaged = {k: parallel.full(v) for k, v in ema.items()} if ema is not None else None
+    torch.distributed.barrier()  # every shard and random state is on disk
+    if rank == 0:
+        model.save_pretrained(tmp, cfg.data.path, (data.ds.mode, data.ds.level), averaged, weights)
+        _finish(out, tmp, final, step, loader, cfg, keep)
+    torch.distributed.barrier()
+    return final
+
+
 def save_checkpoint(
     out: Path,
     step: int,
@@ -53,12 +103,4 @@ def save_checkpoint(
         },
         tmp / "optimizer.pt",
     )
-    if (out / "fast_tokenizer").is_dir():
-        shutil.copytree(out / "fast_tokenizer", tmp / "fast_tokenizer")
-    state = {"step": step, "train": to_dict(cfg), "sampler": loader.state_dict()}
-    (tmp / "state.json").write_text(json.dumps(state, indent=1))
-    os.replace(tmp, final)
-    done = sorted((out / CHECKPOINTS).glob("step_???????"))
-    for old in done[:-keep]:
-        shutil.rmtree(old)
-    return final
+    return _finish(out, tmp, final, step, loader, cfg, keep)

@@ -180,12 +180,15 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     init: str = ""  # checkpoint whose weights start the run (stage 2)
+    # Under torchrun: "ddp" replicates the model on every rank, "fsdp" shards it (FSDP2).
+    parallel: str = "ddp"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     log: LogConfig = field(default_factory=LogConfig)
 
     def __post_init__(self) -> None:
+        _one_of(self, parallel=("ddp", "fsdp"))
         blank = PolicyConfig()
         for name, source in FROM_DATA.items():
             if getattr(self.policy, name) != getattr(blank, name):

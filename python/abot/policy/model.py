@@ -121,16 +121,18 @@ class AMLPolicy(nn.Module):
         data: str | Path,
         norm: tuple[str, str],
         ema: dict[str, torch.Tensor] | None = None,
+        weights: dict[str, torch.Tensor] | None = None,
     ) -> None:
-        """Writes what inference needs into ``folder``: the weights (and their EMA), the
-        config with the normalisation ``norm`` = (mode, level), and the sources and statistics
-        of ``data``, the UniACT dataset it was trained on (or a saved policy's folder)."""
+        """Writes what inference needs into ``folder``: the weights (``weights``, gathered from
+        a sharded model, or this model's own) and their EMA, the config with the normalisation
+        ``norm`` = (mode, level), and the sources and statistics of ``data``, the UniACT
+        dataset it was trained on (or a saved policy's folder)."""
         from safetensors.torch import save_file
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        weights = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        save_file(weights, str(folder / WEIGHTS))
+        own = weights if weights is not None else self.state_dict()
+        save_file({k: v.detach().cpu().contiguous() for k, v in own.items()}, str(folder / WEIGHTS))
         if ema is not None:
             save_file({k: v.cpu().contiguous() for k, v in ema.items()}, str(folder / EMA_WEIGHTS))
         for name in (META_SOURCES, META_STATS):

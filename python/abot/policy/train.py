@@ -31,7 +31,13 @@ import torch
 from torch import nn
 
 from abot.keys import ACTION, ACTION_MASK
-from abot.policy.checkpoint import CHECKPOINTS, latest_checkpoint, save_checkpoint
+from abot.policy import parallel
+from abot.policy.checkpoint import (
+    CHECKPOINTS,
+    latest_checkpoint,
+    save_checkpoint,
+    save_sharded_checkpoint,
+)
 from abot.policy.config import OptimConfig, TrainConfig, to_dict
 from abot.policy.data import Data
 from abot.policy.model import AMLPolicy
@@ -146,6 +152,9 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         if src is None:
             raise FileNotFoundError(f"init {cfg.init!r}: no checkpoint there")
         model.load_weights(src, ema=True)
+    sharded = cfg.parallel == "fsdp" and world > 1
+    if sharded:
+        parallel.fully_shard_policy(model, device)
     ema = (
         {k: v.detach().clone() for k, v in model.state_dict().items()}
         if cfg.optim.ema > 0
@@ -156,7 +165,14 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         _param_groups(model, cfg.optim.weight_decay), lr=cfg.optim.lr, betas=(0.9, 0.95)
     )
     step = 0
-    if resume is not None:
+    if resume is not None and sharded:
+        state = json.loads((resume / "state.json").read_text())
+        rng = parallel.load_sharded(resume, model, opt, ema)
+        torch.set_rng_state(rng["torch_rng"])
+        gen.set_state(rng["generator"])
+        step = int(state["step"])
+        data.sampler.load_state_dict(state["sampler"])
+    elif resume is not None:
         state = json.loads((resume / "state.json").read_text())
         model.load_weights(resume)
         if ema is not None and (resume / "ema.safetensors").is_file():
@@ -169,6 +185,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         gen.set_state(extra["generator"])
         step = int(state["step"])
         data.sampler.load_state_dict(state["sampler"])
+    if resume is not None:
         if rank == 0 and (out / METRICS).is_file():  # drop what ran after that checkpoint
             rows = (out / METRICS).read_text().splitlines()
             kept = [r for r in rows if r.strip() and json.loads(r)["step"] <= step]
@@ -180,11 +197,11 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     if ema is not None:
         for k, v in model.state_dict().items():
             pair = averaged if v.dtype.is_floating_point and k not in buffers else copied
-            pair[0].append(ema[k])
-            pair[1].append(v)
+            pair[0].append(parallel.local(ema[k]))  # under FSDP: this rank's shards
+            pair[1].append(parallel.local(v))
     ddp = (
         nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-        if world > 1
+        if world > 1 and not sharded
         else model
     )
     loader = make_loader(
@@ -242,7 +259,10 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                 weight = counts[i] / max(sum(counts), 1.0)
                 # Gradients are averaged over the ranks once per optimiser step, on its last
                 # micro-batch; the others only accumulate locally.
-                inner = i < accumulate - 1 and isinstance(ddp, nn.parallel.DistributedDataParallel)
+                inner = i < accumulate - 1
+                if sharded:  # FSDP reduce-scatters the gradients only when told to
+                    model.set_requires_gradient_sync(not inner)  # type: ignore[operator]
+                inner = inner and isinstance(ddp, nn.parallel.DistributedDataParallel)
                 with ddp.no_sync() if inner else contextlib.nullcontext():  # type: ignore[operator]
                     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
                         out_losses = ddp(batch, gen, fast_targets)
@@ -250,7 +270,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                 for k, v in out_losses.items():
                     losses[k] = losses.get(k, 0) + v.detach() * weight
                 seen += len(batch[ACTION]) * world
-            gnorm = nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip)
+            gnorm = parallel.full(nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.clip))
             clipped, since = clipped + (gnorm > cfg.optim.clip), since + 1
             opt.step()
             if ema is not None:
@@ -281,8 +301,10 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.4f}")
             if step % cfg.log.val_every == 0 or step == cfg.optim.max_steps:
+                # Under FSDP every rank gathers the weights; rank 0 validates an unsharded copy.
+                unsharded = _unsharded(model, ema, pcfg) if sharded else None
                 if rank == 0 and metrics is not None:
-                    shadow = _with_ema(model, ema)
+                    shadow = unsharded or _with_ema(model, ema)
                     v = validate(shadow, data, cfg, device)
                     row = {"step": step, "validation": v}
                     if tokenizer is not None and len(data.val_frames):
@@ -290,7 +312,11 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                     metrics.write(json.dumps(row) + "\n")
                     metrics.flush()
             if step % cfg.log.ckpt_every == 0 or step == cfg.optim.max_steps:
-                if rank == 0:
+                if sharded:
+                    last = save_sharded_checkpoint(
+                        out, step, model, ema, opt, data, loader, gen, cfg, cfg.log.keep
+                    )
+                elif rank == 0:
                     last = save_checkpoint(
                         out, step, model, ema, opt, data, loader, gen, cfg, cfg.log.keep
                     )
@@ -306,6 +332,23 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         last = latest_checkpoint(out)
     assert last is not None
     return last, model
+
+
+def _unsharded(
+    model: AMLPolicy, ema: dict[str, torch.Tensor] | None, pcfg: Any
+) -> AMLPolicy | None:
+    """A plain copy of a sharded model with its EMA (or live) weights on rank 0; every rank
+    takes part in the gathering, the others get None."""
+    weights = (
+        {k: parallel.full(v) for k, v in ema.items()}
+        if ema is not None
+        else parallel.full_state(model)
+    )
+    if _rank() != 0:
+        return None
+    plain = AMLPolicy(pcfg)
+    plain.load_state_dict(weights)
+    return plain
 
 
 def _with_ema(model: AMLPolicy, ema: dict[str, torch.Tensor] | None) -> AMLPolicy:
