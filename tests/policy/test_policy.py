@@ -610,6 +610,7 @@ def test_bad_settings_are_refused_before_any_data_is_read(tmp_path, capsys):
         ("data.norm=zscore", "norm must be one of"),
         ("data.batch_size=0", "batch_size must be >= 1"),
         ("optim.ema=1.5", "ema must be in [0, 1)"),
+        ("parallel=zero3", "parallel must be one of ('ddp', 'fsdp')"),
     ):
         assert main(["train", "--data", missing, "--set", pair]) == 2
         err = capsys.readouterr().err
