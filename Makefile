@@ -56,7 +56,7 @@ test-quick: $(BUILD) ## pytest without the slow end-to-end tests
 	$(PY) -m pytest -q -m "not slow"
 
 test-rust: $(DEPS)
-	cargo test --workspace --release --exclude abot-py
+	cargo test --workspace --profile release-test --exclude abot-py
 
 test-python: $(BUILD)
 	$(PY) -m pytest -q --durations=15

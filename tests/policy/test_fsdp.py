@@ -103,51 +103,31 @@ def _torchrun(script: Path, *args: str, timeout: int = 300) -> str:
     return done.stdout
 
 
-@pytest.fixture(scope="module")
-def qwen(tmp_path_factory):
-    pytest.importorskip("transformers")
-    sys.path.insert(0, str(Path(__file__).parent))
-    from vlm_fixture import tiny_qwen3_vl
-
-    return tiny_qwen3_vl(tmp_path_factory.mktemp("qwen") / "qwen")
-
-
-def test_fsdp_matches_one_process_doing_the_same_steps(qwen, tmp_path):
-    script = tmp_path / "fsdp.py"
-    script.write_text(EQUIVALENCE)
-    line = next(x for x in _torchrun(script, str(qwen)).splitlines() if x.startswith("RESULT"))
-    ref, got, worst, sharded, total = json.loads(line.removeprefix("RESULT"))
-    # fp32 on one CPU: the same sums in another order (the gradient reduce-scatter).
-    np.testing.assert_allclose(got, ref, rtol=1e-5)
-    assert worst <= 1e-5, worst
-    assert sharded < 0.6 * total  # each rank holds about half of the parameters
-
-
 TRAIN = """
-import sys, torch
 from safetensors.torch import save_file
-from abot.policy import parallel
 from abot.policy.config import TrainConfig, override
 from abot.policy.train import run
-cfg = override(TrainConfig(), sys.argv[1:])
-ckpt, model = run(cfg)
-weights = parallel.full_state(model)
-if torch.distributed.get_rank() == 0:
-    save_file(weights, f"{cfg.out}/final.safetensors")
+# The same settings three times: 4 steps at once, then 2 and a resumed run to 4 (it builds
+# everything again from the checkpoint on disk, as a new process would).
+for out, steps in (("whole", 4), ("cut", 2), ("cut", 4)):
+    cfg = override(TrainConfig(), [f"out={sys.argv[2]}/{out}", f"optim.max_steps={steps}",
+                                   *sys.argv[3:]])
+    ckpt, model = run(cfg)
+    weights = parallel.full_state(model)
+    if rank == 0:
+        save_file(weights, f"{cfg.out}/final.safetensors")
 """
 
 
-def _settings(data, qwen, out, steps):
+def _settings(data, qwen):
     return [
         f"data.path={data}",
-        f"out={out}",
         "parallel=fsdp",
         f"policy.features=vlm:{qwen}",
         "policy.size=tiny",
         "policy.action_queries=4",
         "policy.k_draws=1",
         "data.batch_size=2",
-        f"optim.max_steps={steps}",
         "optim.accumulate=2",
         "log.val_every=100",
         "log.log_every=1",
@@ -157,19 +137,38 @@ def _settings(data, qwen, out, steps):
     ]
 
 
-def test_fsdp_checkpoints_resume_exactly_and_load_in_one_process(mw_uniact, qwen, tmp_path):
+@pytest.fixture(scope="module")
+def sharded_runs(mw_uniact, tmp_path_factory):
+    """One torchrun (its start-up is most of the cost): the equivalence check, then the runs."""
+    pytest.importorskip("transformers")
+    sys.path.insert(0, str(Path(__file__).parent))
+    from vlm_fixture import tiny_qwen3_vl
+
+    tmp = tmp_path_factory.mktemp("fsdp")
+    qwen = tiny_qwen3_vl(tmp / "qwen")
+    script = tmp / "fsdp.py"
+    script.write_text(EQUIVALENCE + TRAIN)
+    stdout = _torchrun(script, str(qwen), str(tmp), *_settings(mw_uniact, qwen), timeout=600)
+    line = next(x for x in stdout.splitlines() if x.startswith("RESULT"))
+    return {"equivalence": json.loads(line.removeprefix("RESULT")), "out": tmp}
+
+
+def test_fsdp_matches_one_process_doing_the_same_steps(sharded_runs):
+    ref, got, worst, sharded, total = sharded_runs["equivalence"]
+    # fp32 on one CPU: the same sums in another order (the gradient reduce-scatter).
+    np.testing.assert_allclose(got, ref, rtol=1e-5)
+    assert worst <= 1e-5, worst
+    assert sharded < 0.6 * total  # each rank holds about half of the parameters
+
+
+def test_fsdp_checkpoints_resume_exactly_and_load_in_one_process(sharded_runs):
     from safetensors.torch import load_file
 
     from abot.policy.checkpoint import latest_checkpoint
     from abot.policy.inference import TrainedPolicy
     from abot.policy.validation import validation_mae
 
-    script = tmp_path / "train.py"
-    script.write_text(TRAIN)
-    whole, cut = tmp_path / "whole", tmp_path / "cut"
-    _torchrun(script, *_settings(mw_uniact, qwen, whole, 4))
-    _torchrun(script, *_settings(mw_uniact, qwen, cut, 2))
-    _torchrun(script, *_settings(mw_uniact, qwen, cut, 4))  # resumes from step 2
+    whole, cut = sharded_runs["out"] / "whole", sharded_runs["out"] / "cut"
     step2 = whole / "checkpoints" / "step_0000002"
     assert (step2 / "dcp" / ".metadata").is_file()
     assert sorted(p.name for p in step2.glob("rng_rank*.pt")) == ["rng_rank0.pt", "rng_rank1.pt"]

@@ -29,7 +29,8 @@ BOWL_TASK = "libero_goal/put_the_bowl_on_the_plate"
 @pytest.fixture(scope="module")
 def libero_rec(tmp_path_factory):
     out = tmp_path_factory.mktemp("lb") / "rec"
-    record("libero", [BOWL_TASK], 2, out, cameras=[], seed=2, workers=2, progress=False)
+    # In this process (workers=1): the env is built once and kept for every later episode.
+    record("libero", [BOWL_TASK], 2, out, cameras=[], seed=2, workers=1, progress=False)
     return out
 
 
@@ -109,7 +110,7 @@ def test_libero_replay_through_the_unified_space_reproduces_the_recording(libero
     spec = Source.from_preset("libero", ".").spec
     replay = functools.partial(ev.Replay.from_dataset, str(libero_rec))
     through = functools.partial(ev.unified_wrapper, replay, spec)
-    summary = ev.evaluate(cfg, through, tmp_path / "ev", workers=2, progress=False)
+    summary = ev.evaluate(cfg, through, tmp_path / "ev", workers=1, progress=False)
     assert summary["overall"]["successes"] == 2, summary
     lengths = {e["index"]: e["length"] for e in meta["episodes"]}
     for line in (tmp_path / "ev" / ev.RESULTS).read_text().splitlines():
@@ -120,7 +121,7 @@ def test_libero_replay_through_the_unified_space_reproduces_the_recording(libero
 @pytest.mark.slow
 def test_expert_solves_shipped_init_states_by_liberos_own_check(tmp_path):
     cfg = ev.EvalConfig("libero", (OBJECT_TASK,), 2, seed=0, execute=1)
-    summary = ev.evaluate(cfg, ev.Expert, tmp_path / "ev", workers=2, progress=False)
+    summary = ev.evaluate(cfg, ev.Expert, tmp_path / "ev", workers=1, progress=False)
     assert summary["overall"]["successes"] == 2, summary
     # Episode i starts from init state i, whatever the seed.
     env = lb.LiberoEnv(OBJECT_TASK, 123, 1)
