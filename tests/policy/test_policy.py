@@ -142,19 +142,16 @@ def test_vlm_adapter_on_a_tiny_qwen3_vl(tmp_path):
     pytest.importorskip("transformers")
     from vlm_fixture import tiny_qwen3_vl
 
-    from abot.policy.vlm import VLMFeatures
+    from abot.policy.vlm import VLM_KEYS, VLMFeatures
 
     folder = tiny_qwen3_vl(tmp_path / "qwen")
     batch = _batch(b=2, size=64)
     last = VLMFeatures.from_pretrained(folder, cameras=("main",)).eval()
+
     tokens, mask = last(batch)
-    # Independent path: the model's own forward from token ids.
-    enc = last.processor(
-        text=last._prompts(batch)[0],
-        images=last._prompts(batch)[1],
-        return_tensors="pt",
-        padding=True,
-    )
+    # Independent path: the model's own forward from the processor's token ids.
+    prepared = last.inputs(batch)
+    enc = {k.removeprefix("vlm."): prepared[k] for k in VLM_KEYS}
     with torch.no_grad():
         ref = last.vlm(**enc, output_hidden_states=True).hidden_states
     m = enc["attention_mask"].bool()
@@ -698,3 +695,35 @@ def test_gradient_accumulation_matches_one_large_batch(mw_uniact, tmp_path):
         assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-4)
     for k in w1:
         torch.testing.assert_close(w2[k], w1[k], rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_the_vlm_processor_runs_in_the_loader_workers(mw_uniact, tmp_path):
+    """The training loader hands the step the VLM's inputs as tensors, made in its worker; the
+    condition tokens are those of the same batch processed on the spot (inference's path)."""
+    pytest.importorskip("transformers")
+    from vlm_fixture import tiny_qwen3_vl
+
+    from abot.data.loader import UniActDataset, make_loader
+    from abot.policy.vlm import VLM_KEYS, VLMFeatures
+
+    features = VLMFeatures.from_pretrained(
+        tiny_qwen3_vl(tmp_path / "qwen"), cameras=("main",), image_size=32
+    ).eval()
+    ds = UniActDataset(mw_uniact)
+
+    def where(batch):  # runs in the worker (forked), so its pid is not ours
+        batch = features.inputs(batch)
+        batch["pid"] = torch.full((len(batch["action"]),), os.getpid())
+        return batch
+
+    prepared = next(iter(make_loader(ds, 4, num_workers=1, transform=where)))
+    raw = next(iter(make_loader(ds, 4)))
+    pids = set(prepared["pid"].tolist())
+    assert pids and os.getpid() not in pids
+    assert all(torch.is_tensor(prepared[k]) for k in VLM_KEYS)
+    assert VLM_KEYS[0] not in raw
+    with torch.no_grad():
+        a, ma = features(prepared)
+        b, mb = features(raw)
+    assert torch.equal(ma, mb)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)

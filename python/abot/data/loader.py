@@ -27,7 +27,7 @@ Steps past an episode's end are zero-motion deltas with the gripper held at its 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Literal
@@ -465,13 +465,26 @@ class RawDataset(Dataset):
 
 
 class _Batches(Dataset):
-    """Index = a list of frame indices; item = that batch (numpy), for the workers."""
+    """Index = a list of frame indices; item = that batch (numpy), for the workers; with a
+    ``transform``, the list of its ``batch_size`` batches, each as tensors and transformed."""
 
-    def __init__(self, dataset: UniActDataset | RawDataset) -> None:
-        self.dataset = dataset
+    def __init__(
+        self,
+        dataset: UniActDataset | RawDataset,
+        batch_size: int,
+        transform: Callable[[dict[str, Any]], dict[str, Any]] | None,
+    ) -> None:
+        self.dataset, self.batch_size, self.transform = dataset, batch_size, transform
 
-    def __getitem__(self, indices: list[int]) -> dict[str, Any]:
-        return self.dataset.get_batch(indices)
+    def __getitem__(self, indices: list[int]) -> Any:
+        big = self.dataset.get_batch(indices)
+        if self.transform is None:
+            return big
+        b = self.batch_size
+        return [
+            self.transform(to_torch({k: v[i : i + b] for k, v in big.items()}))
+            for i in range(0, len(indices), b)
+        ]
 
 
 def _keep(batch: Any) -> Any:
@@ -496,6 +509,7 @@ class Loader:
         persistent_workers: bool,
         drop_last: bool,
         group: int = 8,
+        transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     ) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -503,7 +517,7 @@ class Loader:
         self._base = self._consumed = 0
         self.group = group if num_workers > 0 else 1
         self._loader = DataLoader(
-            _Batches(dataset),
+            _Batches(dataset, batch_size, transform),
             batch_size=None,
             sampler=BatchSampler(sampler, batch_size * self.group, False),
             num_workers=num_workers,
@@ -515,13 +529,18 @@ class Loader:
         b = self.batch_size
         self._base, self._consumed = int(getattr(self.sampler, "_start", 0)), 0
         for big in self._loader:
-            n = len(big[keys.ACTION])
-            for i in range(0, n, b):
-                if self.drop_last and i + b > n:
+            if isinstance(big, list):  # split and transformed in the worker
+                parts = big
+            else:
+                n = len(big[keys.ACTION])
+                parts = [
+                    to_torch({k: v[i : i + b] for k, v in big.items()}) for i in range(0, n, b)
+                ]
+            for batch in parts:
+                if self.drop_last and len(batch[keys.ACTION]) < b:
                     return
-                batch = {k: v[i : i + b] for k, v in big.items()}
                 self._consumed += len(batch[keys.ACTION])
-                yield to_torch(batch)
+                yield batch
 
     def state_dict(self) -> dict[str, int]:
         """The sampler's state at what this loader has handed out (workers and prefetching
@@ -542,8 +561,10 @@ def make_loader(
     num_workers: int = 0,
     persistent_workers: bool = False,
     drop_last: bool = False,
+    transform: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
 ) -> Loader:
-    """Batches of ``dataset`` (tensors), each gathered in one vectorised call.
+    """Batches of ``dataset`` (tensors), each gathered in one vectorised call; ``transform``
+    (picklable) runs on each batch in the workers, e.g. a VLM's processor.
 
     ``sampler`` decides which frames are drawn (see :mod:`abot.data.sampling`; default: each
     frame once, in order). Forked workers are safe: abot_core switches its thread pool off in
@@ -560,4 +581,5 @@ def make_loader(
         num_workers,
         persistent_workers,
         drop_last,
+        transform=transform,
     )

@@ -224,11 +224,15 @@ _SECTIONS: dict[type, str] = {
 
 RECIPES: dict[str, TrainConfig] = {
     "default": TrainConfig(),
+    # The report's two stages, at its 224x224 images.
     "pretrain": TrainConfig(
-        policy=PolicyConfig(head="both"), optim=OptimConfig(max_steps=20_000, ema=0.999)
+        policy=PolicyConfig(head="both"),
+        data=DataConfig(image_size=224),
+        optim=OptimConfig(max_steps=20_000, ema=0.999),
     ),
     "sft": TrainConfig(
         policy=PolicyConfig(dropout=0.1),
+        data=DataConfig(image_size=224),
         optim=OptimConfig(
             lr=5e-5, min_lr=5e-6, warmup=50, action_noise=0.02, max_steps=5_000, ema=0.999
         ),

@@ -56,6 +56,7 @@ def build_features(cfg: PolicyConfig, dim: int) -> FeatureProvider:
             cameras=cfg.cameras,
             layer=cfg.vlm_layer,
             action_queries=cfg.action_queries,
+            image_size=cfg.image_size,
         )
     if not cfg.encoder3d:
         return base

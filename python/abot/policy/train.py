@@ -204,6 +204,9 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         if world > 1 and not sharded
         else model
     )
+    # A VLM's processor (prompts, image resize and patching, tokens) runs in the loader's
+    # workers, beside decoding: the step gets its inputs as tensors.
+    vlm_inputs = getattr(getattr(model.features, "base", model.features), "inputs", None)
     loader = make_loader(
         data.ds,
         cfg.data.batch_size,
@@ -211,6 +214,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         num_workers=cfg.data.workers,
         persistent_workers=cfg.data.workers > 0,
         drop_last=True,
+        transform=vlm_inputs,
     )
     autocast = device.type == "cuda"
     metrics = (out / METRICS).open("a") if rank == 0 else None
