@@ -389,8 +389,10 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
         "from safetensors.torch import save_file\n"
         "from abot.policy.config import TrainConfig, override\nfrom abot.policy.train import run\n"
         "DDP = torch.nn.parallel.DistributedDataParallel\n"
-        "inner, no_sync = [], DDP.no_sync\n"
+        "inner, no_sync, init, unused = [], DDP.no_sync, DDP.__init__, []\n"
         "DDP.no_sync = lambda self: inner.append(1) or no_sync(self)\n"
+        "DDP.__init__ = lambda self, m, **k: unused.append(k['find_unused_parameters']) or "
+        "init(self, m, **k)\n"
         f"cfg = override(TrainConfig(), ['data.path={mw_uniact}', 'out={out}', "
         "'policy.size=tiny', 'data.batch_size=4', 'optim.max_steps=3', 'policy.k_draws=1', "
         "'optim.accumulate=2', 'log.val_every=100', 'log.ckpt_every=100', "
@@ -400,6 +402,7 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
         "save_file({k: v.contiguous() for k, v in model.state_dict().items()},"
         " f'{cfg.out}/rank{rank}.safetensors')\n"
         "open(f'{cfg.out}/inner{rank}', 'w').write(str(len(inner)))\n"
+        "open(f'{cfg.out}/unused{rank}', 'w').write(str(unused))\n"
     )
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(
@@ -423,6 +426,8 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     r0, r1 = load_file(str(out / "rank0.safetensors")), load_file(str(out / "rank1.safetensors"))
     assert r0.keys() == r1.keys() and all(torch.equal(r0[k], r1[k]) for k in r0)
     assert [(out / f"inner{r}").read_text() for r in (0, 1)] == ["3", "3"]  # one per step
+    # Every parameter gets a gradient here, so DDP is not asked to search for unused ones.
+    assert [(out / f"unused{r}").read_text() for r in (0, 1)] == ["[False]", "[False]"]
     saved = _weights(latest_checkpoint(out))
     assert all(torch.equal(saved[k], r0[k]) for k in r0)
     assert json.loads((latest_checkpoint(out) / "state.json").read_text())["step"] == 3
@@ -727,3 +732,30 @@ def test_the_vlm_processor_runs_in_the_loader_workers(mw_uniact, tmp_path):
         b, mb = features(raw)
     assert torch.equal(ma, mb)
     torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_the_ddp_probe_finds_parameters_a_step_leaves_without_gradient(mw_uniact, tmp_path):
+    """Features from the VLM's intermediate layer leave its last layer out of the loss: DDP
+    must then search for unused parameters; from the last layer it need not. The probe leaves
+    every random state as it found it."""
+    pytest.importorskip("transformers")
+    from vlm_fixture import tiny_qwen3_vl
+
+    from abot.policy.data import Data
+    from abot.policy.model import AMLPolicy
+    from abot.policy.train import _unused_parameters
+
+    folder = tiny_qwen3_vl(tmp_path / "qwen")
+    cfg = _cfg(mw_uniact, tmp_path / "run", "data.batch_size=2")
+    data = Data(cfg, 0, 1)
+    for layer, expected in (("last", False), ("intermediate", True)):
+        pcfg = PolicyConfig(
+            size="tiny", features=f"vlm:{folder}", cameras=data.cameras, vlm_layer=layer
+        )
+        model = AMLPolicy(pcfg).train()
+        gen = torch.Generator().manual_seed(3)
+        before = torch.get_rng_state(), gen.get_state()
+        assert _unused_parameters(model, data, cfg, gen, None, model.features.inputs) is expected
+        assert torch.equal(before[0], torch.get_rng_state())
+        assert torch.equal(before[1], gen.get_state())
+        assert all(p.grad is None for p in model.parameters())

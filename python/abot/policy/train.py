@@ -199,11 +199,6 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             pair = averaged if v.dtype.is_floating_point and k not in buffers else copied
             pair[0].append(parallel.local(ema[k]))  # under FSDP: this rank's shards
             pair[1].append(parallel.local(v))
-    ddp = (
-        nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-        if world > 1 and not sharded
-        else model
-    )
     # A VLM's processor (prompts, image resize and patching, tokens) runs in the loader's
     # workers, beside decoding: the step gets its inputs as tensors.
     vlm_inputs = getattr(getattr(model.features, "base", model.features), "inputs", None)
@@ -216,6 +211,13 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         drop_last=True,
         transform=vlm_inputs,
     )
+    model.train()
+    ddp: nn.Module = model
+    if world > 1 and not sharded:
+        # Searching the graph for parameters without a gradient costs DDP a pass every step;
+        # it is asked to only where a probe step leaves some without one.
+        unused = _unused_parameters(model, data, cfg, gen, tokenizer, vlm_inputs)
+        ddp = nn.parallel.DistributedDataParallel(model, find_unused_parameters=unused)
     autocast = device.type == "cuda"
     metrics = (out / METRICS).open("a") if rank == 0 else None
     bar = None
@@ -229,7 +231,6 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     clipped: torch.Tensor | int = 0
     since = 0
     model.set_grad_checkpointing(cfg.optim.grad_checkpointing)
-    model.train()
     last = resume
     accumulate, pending = cfg.optim.accumulate, []
     while step < cfg.optim.max_steps:
@@ -336,6 +337,43 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         last = latest_checkpoint(out)
     assert last is not None
     return last, model
+
+
+def _unused_parameters(
+    model: AMLPolicy,
+    data: Data,
+    cfg: TrainConfig,
+    gen: torch.Generator,
+    tokenizer: Any,
+    transform: Any,
+) -> bool:
+    """Whether a training step leaves a trainable parameter without a gradient on some rank:
+    one forward and backward of the first training frames, every random state restored after
+    (a resumed run stays on the uninterrupted run's stream)."""
+    from abot.data.loader import to_torch
+
+    states = torch.get_rng_state(), gen.get_state()
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None
+    idx = np.flatnonzero(data.train_frames)[: cfg.data.batch_size]
+    batch = to_torch(data.ds.get_batch(idx))
+    if transform is not None:
+        batch = transform(batch)
+    targets = None
+    if tokenizer is not None:
+        targets = model.fast.targets(tokenizer.encode(batch[ACTION].double().numpy()))  # type: ignore[union-attr]
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=next(model.parameters()).is_cuda):
+        model(batch, gen, targets)["loss"].backward()
+    unused = any(p.requires_grad and p.grad is None for p in model.parameters())
+    model.zero_grad(set_to_none=True)
+    torch.set_rng_state(states[0])
+    gen.set_state(states[1])
+    if cuda is not None:
+        torch.cuda.set_rng_state_all(cuda)
+    if not torch.distributed.is_initialized():
+        return unused
+    flag = torch.tensor([int(unused)], device=next(model.parameters()).device)
+    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+    return bool(flag.item())
 
 
 def _unsharded(
