@@ -6,10 +6,15 @@ sample, chunk 16, bf16 on a GPU (fp32 master weights and reductions).
 
     torchrun --nproc_per_node 1 benches/bench_train_scale.py --shapes 4b --micro 1 2 4   # GPU
     torchrun --nproc_per_node 2 benches/bench_train_scale.py                            # CPU
+    python benches/bench_train_scale.py --flops      # the 4b shapes' FLOPs per sample, on a CPU
 
 On a CPU it runs the tiny shapes (a 0.6 M-parameter Qwen3-VL, the tiny DiT, 64x64 images) to
 check the code path; its times say nothing about a GPU. Prints one markdown row per setting:
 step time, samples/s over all ranks, and peak GPU memory per rank.
+
+``--flops`` needs no GPU and no process group: it builds the 4b shapes in bf16 (about 9 GB of
+memory) and counts the matrix-multiply and attention FLOPs of one sample's forward pass with
+torch's ``FlopCounterMode``, per module.
 """
 
 from __future__ import annotations
@@ -110,12 +115,57 @@ def batch(b: int, image: int, device: torch.device) -> dict:
     return {k: v.to(device) if torch.is_tensor(v) else v for k, v in out.items()}
 
 
+def count_flops(image: int) -> None:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    torch.set_default_dtype(torch.bfloat16)
+    model = build("4b", torch.device("cpu"), image)
+    params = {
+        "VLM": sum(p.numel() for p in model.features.parameters()),
+        "all": sum(p.numel() for p in model.parameters()),
+    }
+    data = batch(1, image, torch.device("cpu"))
+    counter = FlopCounterMode(display=False, depth=4)
+    t0 = time.perf_counter()
+    # Every module's floating inputs in the weights' dtype (some of ours upcast on purpose);
+    # the count does not depend on the dtype.
+    cast = torch.nn.modules.module.register_module_forward_pre_hook(
+        lambda _, args: tuple(
+            a.to(torch.bfloat16) if torch.is_tensor(a) and a.is_floating_point() else a
+            for a in args
+        )
+    )
+    with torch.no_grad(), counter:
+        model(data, torch.Generator().manual_seed(0))
+    cast.remove()
+    dt = time.perf_counter() - t0
+    total = counter.get_total_flops()
+    per_module = counter.get_flop_counts()
+    print(
+        f"4b shapes, one sample (two {image}x{image} cameras, chunk 16), forward pass counted in "
+        f"{dt:.0f} s on {platform.processor() or 'CPU'}, {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
+        f"torch {torch.__version__}; parameters: VLM {params['VLM'] / 1e9:.2f} B, "
+        f"all {params['all'] / 1e9:.2f} B"
+    )
+    print("| module | forward GFLOPs per sample |")
+    print("|---|---|")
+    for name in sorted(per_module, key=lambda n: (n.count("."), n)):
+        flops = sum(per_module[name].values())
+        if name != "Global" and name.count(".") <= 3 and flops >= 1e8:
+            print(f"| {name} | {flops / 1e9:.1f} |")
+    print(f"| total | {total / 1e9:.1f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--shapes", choices=["tiny", "4b"], default=None)
     ap.add_argument("--micro", nargs="*", type=int, default=[1, 2, 4])
     ap.add_argument("--steps", type=int, default=5, help="timed steps after 2 warm-up steps")
+    ap.add_argument("--flops", action="store_true", help="count the 4b shapes' FLOPs and stop")
     args = ap.parse_args()
+    if args.flops:
+        count_flops(224)
+        return
     from abot.policy import parallel
 
     torch.distributed.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
