@@ -342,7 +342,8 @@ class _Plan:
         return np.r_[np.clip(GAIN * err, -1.0, 1.0), np.zeros(3), grip]
 
 
-# Tasks the scripted expert solves on most init states (docs/results.md has the measured rates).
+# The tasks with a scripted expert (its measured rate per task is in docs/results.md, 35-100 %);
+# a recording keeps only the episodes it solved.
 SCRIPTED = tuple(
     f"{suite}/{task}"
     for suite, tasks in {
