@@ -277,9 +277,10 @@ class LiberoEnv:
         return sim.model._model, sim.data._data
 
 
-# Where to grasp, relative to the object's position (m), by object category: bowls by the rim
-# (the fingers close across its wall), everything else at its origin.
-GRASP_OFFSET = {"akita_black_bowl": (0.0, 0.045, 0.0), "white_bowl": (0.0, 0.045, 0.0)}
+# Bowls are grasped by the rim (the fingers close across its wall): 4.5 cm from the centre of
+# LIBERO's bowl, whose robosuite horizontal radius is 2.5 cm; the perturbed variants' bigger
+# bowls are the same mesh scaled, so the offset scales with that radius.
+RIM, RIM_RADIUS = 0.045, 0.025
 HOVER, LIFT, PLACE = 0.12, 0.22, 0.10  # heights above grasp point / target (m)
 GAIN = 10.0  # command per metre of position error (saturates beyond 10 cm)
 
@@ -305,8 +306,13 @@ class _Plan:
         self.t = 0
         self.hold = np.zeros(3)
 
-    def _category(self, name: str) -> str:
-        return re.sub(r"_\d+$", "", name)
+    def _grasp_offset(self, name: str) -> np.ndarray:
+        """Where to grasp, relative to the object's position: bowls by the rim, everything else
+        at its origin."""
+        if "bowl" not in re.sub(r"_\d+$", "", name):
+            return np.zeros(3)
+        radius = self.env.env.env.objects_dict[name].horizontal_radius
+        return np.array([0.0, RIM * radius / RIM_RADIUS, 0.0])
 
     def _waypoint(self) -> np.ndarray:
         env = self.env
@@ -314,7 +320,7 @@ class _Plan:
         name = self.PHASES[self.phase][0]
         eef = np.asarray(env._obs["robot0_eef_pos"])
         if name in ("hover", "descend", "grasp"):
-            g = env.position(obj) + GRASP_OFFSET.get(self._category(obj), (0.0, 0.0, 0.0))
+            g = env.position(obj) + self._grasp_offset(obj)
             return g + (0, 0, HOVER if name == "hover" else 0.0)
         if name == "lift":
             return self._lift_from + (0, 0, LIFT)
