@@ -50,11 +50,7 @@ $(BUILD): $(DEPS) $(RUST_SRC)
 demo: $(BUILD) ## the main job: record MT10, convert, train the small AML policy, evaluate it (runs/demo/)
 	$(PY) -m abot demo
 
-# The cargo tests need no Python, so they compile while pip downloads the Python dependencies
-# (the one mostly CPU, the other mostly network): a fresh machine saves about two minutes.
-test: ## lint, cargo tests of the workspace, pytest, the wheel
-	$(MAKE) --no-print-directory -j2 test-rust $(BUILD)
-	$(MAKE) --no-print-directory lint test-python wheel
+test: lint test-rust test-python wheel ## lint, cargo tests of the workspace, pytest, the wheel
 
 test-quick: $(BUILD) ## pytest without the slow end-to-end tests
 	$(PY) -m pytest -q -m "not slow"

@@ -202,12 +202,15 @@ def _sim_eval(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from abot.policy.config import load_config, override
-    from abot.policy.train import train
+    from abot.policy.train import close_process_group, train
 
     pairs = [f"data.path={args.data}"] if args.data else []
     pairs += [f"out={args.out}"] if args.out else []
     cfg = override(load_config(args.config), [*pairs, *args.set])
-    print(train(cfg))
+    try:
+        print(train(cfg))
+    finally:
+        close_process_group()
     return 0
 
 

@@ -106,7 +106,7 @@ def _torchrun(script: Path, *args: str, timeout: int = 300) -> str:
 TRAIN = """
 from safetensors.torch import save_file
 from abot.policy.config import TrainConfig, override
-from abot.policy.train import run
+from abot.policy.train import close_process_group, run
 # The same settings three times: 4 steps at once, then 2 and a resumed run to 4 (it builds
 # everything again from the checkpoint on disk, as a new process would).
 for out, steps in (("whole", 4), ("cut", 2), ("cut", 4)):
@@ -116,6 +116,7 @@ for out, steps in (("whole", 4), ("cut", 2), ("cut", 4)):
     weights = parallel.full_state(model)
     if rank == 0:
         save_file(weights, f"{cfg.out}/final.safetensors")
+close_process_group()
 """
 
 

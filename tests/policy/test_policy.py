@@ -387,7 +387,8 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     script.write_text(
         "import sys, torch\n"
         "from safetensors.torch import save_file\n"
-        "from abot.policy.config import TrainConfig, override\nfrom abot.policy.train import run\n"
+        "from abot.policy.config import TrainConfig, override\n"
+        "from abot.policy.train import close_process_group, run\n"
         "DDP = torch.nn.parallel.DistributedDataParallel\n"
         "inner, no_sync, init, unused = [], DDP.no_sync, DDP.__init__, []\n"
         "DDP.no_sync = lambda self: inner.append(1) or no_sync(self)\n"
@@ -403,6 +404,7 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
         " f'{cfg.out}/rank{rank}.safetensors')\n"
         "open(f'{cfg.out}/inner{rank}', 'w').write(str(len(inner)))\n"
         "open(f'{cfg.out}/unused{rank}', 'w').write(str(unused))\n"
+        "close_process_group()\n"
     )
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(

@@ -62,6 +62,14 @@ def _dist() -> tuple[int, int]:
     return (torch.distributed.get_rank(), world) if world > 1 else (0, 1)
 
 
+def close_process_group() -> None:
+    """Destroys the process group :func:`run` started under torchrun. Without it, gloo's worker
+    threads can abort the process as the interpreter exits (SIGABRT, "terminate called without
+    an active exception"), and torchrun reports a finished run as failed."""
+    if torch.distributed.is_initialized():
+        torch.distributed.destroy_process_group()
+
+
 def _device(cfg: TrainConfig, rank: int) -> torch.device:
     if cfg.device != "auto":
         return torch.device(cfg.device)
