@@ -574,6 +574,36 @@ def test_state_dropout_hides_proprioception_from_the_action_expert():
         PolicyConfig(state_dropout=0.5, state_token=True)
 
 
+class _GeneratorOnItsDevice(torch.overrides.TorchFunctionMode):
+    """A draw with an explicit generator must be on the generator's device, as CUDA requires;
+    CPU and meta tensors would not check it themselves."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        g = kwargs.get("generator")
+        if g is not None and torch.device(kwargs.get("device") or "cpu").type != g.device.type:
+            raise RuntimeError(f"{func.__name__}: a {g.device} generator on {kwargs['device']}")
+        return func(*args, **kwargs)
+
+
+@pytest.mark.parametrize("head", ["flow", "mlp"])
+def test_training_and_sampling_off_the_cpu_draw_from_the_cpu_generator(head):
+    """The trainer's generator is a CPU one; on another device (meta here, CUDA on a GPU) every
+    draw of a training step and of sampling must still be made on the CPU and moved."""
+    from abot.policy.config import PolicyConfig
+    from abot.policy.model import AMLPolicy
+
+    cfg = PolicyConfig(size="tiny", horizon=4, state_dropout=0.5, head=head)
+    model = AMLPolicy(cfg).to("meta")
+    batch = _batch(b=2)
+    batch["action"] = torch.zeros(2, 4, 14)
+    batch["action_mask"] = torch.ones(2, 4, 14, dtype=torch.bool)
+    with _GeneratorOnItsDevice():
+        loss = model.train()(batch, torch.Generator().manual_seed(0))["loss"]
+        chunk = model.eval().sample(batch, generator=torch.Generator().manual_seed(0))
+    assert loss.device.type == "meta" and chunk.shape == (2, 4, 14)
+
+
 def test_a_saved_config_loads_back_unchanged(tmp_path):
     from abot.policy.config import RECIPES, from_dict, load_config, settings_help, to_dict
 

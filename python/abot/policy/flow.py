@@ -54,16 +54,14 @@ class FlowHead(nn.Module):
             t_eps,
         )
 
-    def sample_tau(
-        self, n: int, generator: torch.Generator | None = None, device: str | torch.device = "cpu"
-    ) -> torch.Tensor:
+    def sample_tau(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n times from the configured schedule: in [-0.001, 1] for "beta" (as released, u ~
         Beta(1.5, 1) reaches 1), in (0, 1) for "logit_normal"."""
         if self.schedule == "beta":
             # Beta(1.5, 1) by inversion: its CDF is u^1.5.
-            u = torch.rand(n, generator=generator, device=device) ** (1 / 1.5)
+            u = torch.rand(n, generator=generator) ** (1 / 1.5)
             return (0.999 - u) / 0.999
-        z = torch.randn(n, generator=generator, device=device) * 0.8 - 0.8
+        z = torch.randn(n, generator=generator) * 0.8 - 0.8
         return torch.sigmoid(z)
 
     def loss(
@@ -83,8 +81,10 @@ class FlowHead(nn.Module):
         m = mask.repeat_interleave(k, dim=0).to(a.dtype)
         ctx = [c.repeat_interleave(k, dim=0) if c is not None else None for c in context]
         ctx += list(shared)
-        tau = self.sample_tau(len(a), generator, a.device).to(a.dtype)
-        eps = torch.randn(a.shape, generator=generator, device=a.device, dtype=a.dtype)
+        # Drawn on the CPU and moved: a CUDA draw would reject the trainer's CPU generator, and
+        # the same seed gives the same noise on every device.
+        tau = self.sample_tau(len(a), generator).to(a.device, a.dtype)
+        eps = torch.randn(a.shape, generator=generator).to(a.device, a.dtype)
         t = tau[:, None, None]
         noisy = (t * a + (1 - t) * eps) * active_dims(m)
         out = self.model(noisy, tau, *ctx)

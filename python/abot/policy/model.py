@@ -175,7 +175,7 @@ class AMLPolicy(nn.Module):
         p = self.cfg.state_dropout
         if self.null_state is None or not (self.training or p >= 1.0):
             return state
-        drop = torch.rand(len(state), generator=generator, device=device) < p
+        drop = (torch.rand(len(state), generator=generator) < p).to(device)  # CPU draw: see flow
         return torch.where(drop[:, None], self.null_state.to(state.dtype), state)
 
     def forward(
