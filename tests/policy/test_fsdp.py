@@ -99,7 +99,8 @@ def _torchrun(script: Path, *args: str, timeout: int = 300) -> str:
         capture_output=True,
         text=True,
     )
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    # The ranks' own errors come before torchrun's summary of them: keep both.
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-20000:]
     return done.stdout
 
 

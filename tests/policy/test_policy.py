@@ -379,10 +379,11 @@ def test_sft_starts_from_a_checkpoint(mw_uniact, tmp_path):
 
 
 @pytest.mark.slow
-def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
+def test_ddp_ranks_end_with_identical_weights_and_resume_exactly(mw_uniact, tmp_path):
     """Two ranks, two micro-batches per optimiser step: the first accumulates without a
-    gradient all-reduce (DDP's no_sync, counted), the second syncs."""
-    out = tmp_path / "run"
+    gradient all-reduce (DDP's no_sync, counted), the second syncs. The same run cut after the
+    step-2 checkpoint and resumed ends with the same weights: each rank resumes its own random
+    states (its own sample noise), not rank 0's."""
     script = tmp_path / "ddp.py"
     script.write_text(
         "import sys, torch\n"
@@ -394,16 +395,18 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
         "DDP.no_sync = lambda self: inner.append(1) or no_sync(self)\n"
         "DDP.__init__ = lambda self, m, **k: unused.append(k['find_unused_parameters']) or "
         "init(self, m, **k)\n"
-        f"cfg = override(TrainConfig(), ['data.path={mw_uniact}', 'out={out}', "
-        "'policy.size=tiny', 'data.batch_size=4', 'optim.max_steps=3', 'policy.k_draws=1', "
-        "'optim.accumulate=2', 'log.val_every=100', 'log.ckpt_every=100', "
+        "for name, steps in (('whole', 4), ('cut', 2), ('cut', 4)):\n"
+        "    inner.clear()\n"
+        f"    cfg = override(TrainConfig(), ['data.path={mw_uniact}', f'out={tmp_path}/{{name}}', "
+        "'policy.size=tiny', 'data.batch_size=4', f'optim.max_steps={steps}', "
+        "'policy.k_draws=1', 'optim.accumulate=2', 'log.val_every=100', 'log.ckpt_every=2', "
         "'log.progress=false'])\n"
-        "ckpt, model = run(cfg)\n"
-        "rank = torch.distributed.get_rank()\n"
-        "save_file({k: v.contiguous() for k, v in model.state_dict().items()},"
+        "    ckpt, model = run(cfg)\n"
+        "    rank = torch.distributed.get_rank()\n"
+        "    save_file({k: v.contiguous() for k, v in model.state_dict().items()},"
         " f'{cfg.out}/rank{rank}.safetensors')\n"
-        "open(f'{cfg.out}/inner{rank}', 'w').write(str(len(inner)))\n"
-        "open(f'{cfg.out}/unused{rank}', 'w').write(str(unused))\n"
+        "    open(f'{cfg.out}/inner{rank}', 'w').write(str(len(inner)))\n"
+        "    open(f'{cfg.out}/unused{rank}', 'w').write(str(unused[-1]))\n"
         "close_process_group()\n"
     )
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -425,14 +428,20 @@ def test_ddp_ranks_end_with_identical_weights(mw_uniact, tmp_path):
     )
     from safetensors.torch import load_file
 
-    r0, r1 = load_file(str(out / "rank0.safetensors")), load_file(str(out / "rank1.safetensors"))
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    r0, r1 = (load_file(str(whole / f"rank{r}.safetensors")) for r in (0, 1))
     assert r0.keys() == r1.keys() and all(torch.equal(r0[k], r1[k]) for k in r0)
-    assert [(out / f"inner{r}").read_text() for r in (0, 1)] == ["3", "3"]  # one per step
+    assert [(whole / f"inner{r}").read_text() for r in (0, 1)] == ["4", "4"]  # one per step
+    assert [(cut / f"inner{r}").read_text() for r in (0, 1)] == ["2", "2"]  # steps 3 and 4
     # Every parameter gets a gradient here, so DDP is not asked to search for unused ones.
-    assert [(out / f"unused{r}").read_text() for r in (0, 1)] == ["[False]", "[False]"]
-    saved = _weights(latest_checkpoint(out))
+    assert [(whole / f"unused{r}").read_text() for r in (0, 1)] == ["False", "False"]
+    step2 = whole / "checkpoints" / "step_0000002"
+    assert sorted(p.name for p in step2.glob("rng_rank*.pt")) == ["rng_rank0.pt", "rng_rank1.pt"]
+    resumed = load_file(str(cut / "rank1.safetensors"))
+    assert all(torch.equal(resumed[k], r0[k]) for k in r0)
+    saved = _weights(latest_checkpoint(whole))
     assert all(torch.equal(saved[k], r0[k]) for k in r0)
-    assert json.loads((latest_checkpoint(out) / "state.json").read_text())["step"] == 3
+    assert json.loads((latest_checkpoint(cut) / "state.json").read_text())["step"] == 4
 
 
 def test_a_saved_policy_loads_back_without_the_trainer_files(mw_uniact, tmp_path):

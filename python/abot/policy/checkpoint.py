@@ -43,40 +43,27 @@ def _finish(
     return final
 
 
-def save_sharded_checkpoint(
-    out: Path,
-    step: int,
-    model: AMLPolicy,
-    ema: dict[str, torch.Tensor] | None,
-    opt: torch.optim.Optimizer,
-    data: Data,
-    loader: Any,
-    gen: torch.Generator,
-    cfg: TrainConfig,
-    keep: int,
-) -> Path:
-    """:func:`save_checkpoint` of an FSDP run (every rank calls it): the sharded weights,
-    optimiser state and EMA with each rank's random states (``parallel.save_sharded``), and the
-    gathered weights and EMA as a saved policy, so inference needs no process group."""
-    from abot.policy import parallel
+def _random_states(gen: torch.Generator, device: torch.device) -> dict[str, Any]:
+    states = {"torch_rng": torch.get_rng_state(), "generator": gen.get_state()}
+    if device.type == "cuda":  # dropout draws from the device's own generator
+        states["cuda_rng"] = torch.cuda.get_rng_state(device)
+    return states
 
-    rank = torch.distributed.get_rank()
-    final = out / CHECKPOINTS / f"step_{step:07d}"
-    tmp = final.with_name(final.name + ".partial")
-    if rank == 0:
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-    torch.distributed.barrier()
-    rng = {"torch_rng": torch.get_rng_state(), "generator": gen.get_state()}
-    parallel.save_sharded(tmp, model, opt, ema, rng)
-    weights = parallel.full_state(model)
-    averaged = {k: parallel.full(v) for k, v in ema.items()} if ema is not None else None
-    torch.distributed.barrier()  # every shard and random state is on disk
-    if rank == 0:
-        model.save_pretrained(tmp, cfg.data.path, (data.ds.mode, data.ds.level), averaged, weights)
-        _finish(out, tmp, final, step, loader, cfg, keep)
-    torch.distributed.barrier()
-    return final
+
+def restore_random_states(folder: Path, gen: torch.Generator, device: torch.device) -> None:
+    """Sets this rank's random states, and ``gen``'s, to those a checkpoint saved for it."""
+    rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+    path = folder / f"rng_rank{rank}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no random states for rank {rank}; resume on the number of processes the "
+            "checkpoint was saved from"
+        )
+    states = torch.load(path, weights_only=False)
+    torch.set_rng_state(states["torch_rng"])
+    gen.set_state(states["generator"])
+    if device.type == "cuda" and "cuda_rng" in states:
+        torch.cuda.set_rng_state(states["cuda_rng"], device)
 
 
 def save_checkpoint(
@@ -90,17 +77,41 @@ def save_checkpoint(
     gen: torch.Generator,
     cfg: TrainConfig,
     keep: int,
+    device: torch.device,
+    sharded: bool,
 ) -> Path:
+    """Every rank calls it (a collective under torchrun). Rank 0 writes the policy, the
+    optimiser and the run's state; each rank writes its own random states, rng_rank{r}.pt, so
+    that a resumed run draws every rank's noise where it left off. Under FSDP the weights,
+    optimiser state and EMA are sharded (``parallel.save_sharded``) and the gathered weights
+    and EMA are saved as a policy too, so inference needs no process group."""
+    from abot.policy import parallel
+
+    rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
     final = out / CHECKPOINTS / f"step_{step:07d}"
     tmp = final.with_name(final.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    model.save_pretrained(tmp, cfg.data.path, (data.ds.mode, data.ds.level), ema)
-    torch.save(
-        {
-            "optimizer": opt.state_dict(),
-            "torch_rng": torch.get_rng_state(),
-            "generator": gen.get_state(),
-        },
-        tmp / "optimizer.pt",
-    )
-    return _finish(out, tmp, final, step, loader, cfg, keep)
+    if rank == 0:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    _barrier()
+    torch.save(_random_states(gen, device), tmp / f"rng_rank{rank}.pt")
+    if sharded:
+        parallel.save_sharded(tmp, model, opt, ema)
+        weights = parallel.full_state(model)
+        averaged = {k: parallel.full(v) for k, v in ema.items()} if ema is not None else None
+    _barrier()  # every shard and random state is on disk
+    if rank == 0:
+        mode = (data.ds.mode, data.ds.level)
+        if sharded:
+            model.save_pretrained(tmp, cfg.data.path, mode, averaged, weights)
+        else:
+            model.save_pretrained(tmp, cfg.data.path, mode, ema)
+            torch.save({"optimizer": opt.state_dict()}, tmp / "optimizer.pt")
+        _finish(out, tmp, final, step, loader, cfg, keep)
+    _barrier()
+    return final
+
+
+def _barrier() -> None:
+    if torch.distributed.is_initialized():
+        torch.distributed.barrier()

@@ -6,9 +6,9 @@ rest (embeddings, projections, heads) is the root's. Parameters, gradients and o
 are sharded over the ranks; a unit's full weights exist only during its forward and backward.
 On a GPU the units compute in bf16 with fp32 gradient reductions and fp32 master weights (the
 optimiser steps the fp32 shards); on a CPU (gloo) everything stays fp32, which is how the tests
-run it. A checkpoint holds the sharded state in ``dcp/`` and each rank's random states (for
-resuming under FSDP on the same number of ranks) and the gathered weights as a saved policy (for
-single-process inference, ``abot eval`` and ``abot serve``).
+run it. A checkpoint holds the sharded state in ``dcp/`` (for resuming under FSDP on the same
+number of ranks) and the gathered weights as a saved policy (for single-process inference, ``abot
+eval`` and ``abot serve``).
 """
 
 from __future__ import annotations
@@ -79,10 +79,9 @@ def save_sharded(
     model: nn.Module,
     opt: torch.optim.Optimizer,
     ema: dict[str, torch.Tensor] | None,
-    rng: dict[str, Any],
 ) -> None:
     """Every rank writes its shards of the weights, optimiser state and EMA into ``folder``/dcp
-    and its own random states into ``folder``/rng_rank{r}.pt (a collective)."""
+    (a collective)."""
     import torch.distributed.checkpoint as dcp
     from torch.distributed.checkpoint.state_dict import get_state_dict
 
@@ -91,7 +90,6 @@ def save_sharded(
     if ema is not None:
         state["ema"] = ema
     dcp.save(state, checkpoint_id=str(folder / DCP))
-    torch.save(rng, folder / f"rng_rank{torch.distributed.get_rank()}.pt")
 
 
 def load_sharded(
@@ -99,9 +97,9 @@ def load_sharded(
     model: nn.Module,
     opt: torch.optim.Optimizer,
     ema: dict[str, torch.Tensor] | None,
-) -> dict[str, Any]:
+) -> None:
     """Loads what :func:`save_sharded` wrote into the sharded ``model``, ``opt`` and ``ema``
-    (in place); returns this rank's random states."""
+    (in place)."""
     import torch.distributed.checkpoint as dcp
     from torch.distributed.checkpoint.state_dict import get_state_dict, set_state_dict
 
@@ -111,7 +109,3 @@ def load_sharded(
         state["ema"] = ema
     dcp.load(state, checkpoint_id=str(folder / DCP))
     set_state_dict(model, opt, model_state_dict=state["model"], optim_state_dict=state["optim"])
-    path = folder / f"rng_rank{torch.distributed.get_rank()}.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: a sharded checkpoint resumes on its own number of ranks")
-    return torch.load(path, weights_only=False)

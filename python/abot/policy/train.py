@@ -35,8 +35,8 @@ from abot.policy import parallel
 from abot.policy.checkpoint import (
     CHECKPOINTS,
     latest_checkpoint,
+    restore_random_states,
     save_checkpoint,
-    save_sharded_checkpoint,
 )
 from abot.policy.config import OptimConfig, TrainConfig, to_dict
 from abot.policy.data import Data
@@ -127,6 +127,8 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
 
     rank, world = _dist()
     device = _device(cfg, rank)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # NCCL's collectives run on the current device
     out = Path(cfg.out)
     torch.manual_seed(cfg.seed + rank)
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + rank)
@@ -175,9 +177,8 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     step = 0
     if resume is not None and sharded:
         state = json.loads((resume / "state.json").read_text())
-        rng = parallel.load_sharded(resume, model, opt, ema)
-        torch.set_rng_state(rng["torch_rng"])
-        gen.set_state(rng["generator"])
+        parallel.load_sharded(resume, model, opt, ema)
+        restore_random_states(resume, gen, device)
         step = int(state["step"])
         data.sampler.load_state_dict(state["sampler"])
     elif resume is not None:
@@ -189,8 +190,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
             ema = {k: v.to(device) for k, v in load_file(str(resume / "ema.safetensors")).items()}
         extra = torch.load(resume / "optimizer.pt", weights_only=False)
         opt.load_state_dict(extra["optimizer"])
-        torch.set_rng_state(extra["torch_rng"])
-        gen.set_state(extra["generator"])
+        restore_random_states(resume, gen, device)
         step = int(state["step"])
         data.sampler.load_state_dict(state["sampler"])
     if resume is not None:
@@ -325,15 +325,20 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
                     metrics.write(json.dumps(row) + "\n")
                     metrics.flush()
             if step % cfg.log.ckpt_every == 0 or step == cfg.optim.max_steps:
-                if sharded:
-                    last = save_sharded_checkpoint(
-                        out, step, model, ema, opt, data, loader, gen, cfg, cfg.log.keep
-                    )
-                elif rank == 0:
-                    last = save_checkpoint(
-                        out, step, model, ema, opt, data, loader, gen, cfg, cfg.log.keep
-                    )
-                _barrier()
+                last = save_checkpoint(
+                    out,
+                    step,
+                    model,
+                    ema,
+                    opt,
+                    data,
+                    loader,
+                    gen,
+                    cfg,
+                    cfg.log.keep,
+                    device,
+                    sharded,
+                )
         else:
             data.sampler.set_epoch(data.sampler.epoch + 1)
     if bar is not None:
