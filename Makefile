@@ -35,12 +35,14 @@ $(SYSTEM): | $(PY)
 	    $(SUDO) apt-get install -y -q --no-install-recommends $(FFMPEG_LIBS); }
 	touch $@
 
+# uv installs the same pinned set as pip does, in half the time (it downloads in parallel).
+UV := $(VENV)/bin/uv --quiet pip install --no-cache --python $(PY)
 $(DEPS): requirements.txt requirements-libero.txt $(SYSTEM) | $(PY)
-	$(PY) -m pip install -q --no-cache-dir --upgrade pip
-	$(PY) -m pip install -q --no-cache-dir -r requirements.txt
+	$(PY) -m pip install -q --no-cache-dir uv==0.13.15
+	$(UV) -r requirements.txt
 	# openpi's own client, for the server's wire test; it pins numpy < 2, which it does not need
-	$(PY) -m pip install -q --no-cache-dir --no-deps openpi-client==0.1.2
-	$(PY) -m pip install -q --no-cache-dir --no-deps -r requirements-libero.txt
+	$(UV) --no-deps openpi-client==0.1.2
+	$(UV) --no-deps -r requirements-libero.txt
 	touch $@
 
 $(BUILD): $(DEPS) $(RUST_SRC)
