@@ -71,9 +71,10 @@ def close_process_group() -> None:
 
 
 def _device(cfg: TrainConfig, rank: int) -> torch.device:
-    if cfg.device != "auto":
+    """The configured device; "auto" and a bare "cuda" mean this process's GPU under torchrun."""
+    if cfg.device not in ("auto", "cuda"):
         return torch.device(cfg.device)
-    if torch.cuda.is_available():
+    if cfg.device == "cuda" or torch.cuda.is_available():
         return torch.device("cuda", int(os.environ.get("LOCAL_RANK", rank)))
     return torch.device("cpu")
 
