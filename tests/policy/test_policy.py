@@ -310,6 +310,13 @@ def test_resumed_training_ends_with_the_same_weights(mw_uniact, tmp_path, worker
     val = [r["validation"] for r in rows if "validation" in r]
     assert val and set(val[-1]) == {"overall", "datasets", "embodiments"}
     assert 0 < val[-1]["overall"]["mae_pos"] < 0.05  # metres per step, unnormalised
+    if workers == 0:  # a checkpoint from before one random-state file per rank resumes too
+        cut = train(_cfg(mw_uniact, tmp_path / "old", "optim.max_steps=3"))
+        rng = cut / "rng_rank0.pt"
+        torch.save({**torch.load(cut / "optimizer.pt"), **torch.load(rng)}, cut / "optimizer.pt")
+        rng.unlink()
+        old = train(_cfg(mw_uniact, tmp_path / "old"))
+        assert all(torch.equal(v, _weights(old)[k]) for k, v in _weights(full).items())
 
 
 def test_fast_and_flow_heads_train_together(mw_uniact, tmp_path):

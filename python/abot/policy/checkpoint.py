@@ -54,6 +54,8 @@ def restore_random_states(folder: Path, gen: torch.Generator, device: torch.devi
     """Sets this rank's random states, and ``gen``'s, to those a checkpoint saved for it."""
     rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
     path = folder / f"rng_rank{rank}.pt"
+    if not path.is_file() and rank == 0 and (folder / "optimizer.pt").is_file():
+        path = folder / "optimizer.pt"  # written before the states moved to one file per rank
     if not path.is_file():
         raise FileNotFoundError(
             f"{path}: no random states for rank {rank}; resume on the number of processes the "
