@@ -35,7 +35,7 @@ $(SYSTEM): | $(PY)
 	    $(SUDO) apt-get install -y -q --no-install-recommends $(FFMPEG_LIBS); }
 	touch $@
 
-# uv installs the same pinned set as pip does, in half the time (it downloads in parallel).
+# uv installs the same pinned set as pip does, several times faster (parallel downloads).
 UV := $(VENV)/bin/uv --quiet pip install --no-cache --python $(PY)
 $(DEPS): requirements.txt requirements-libero.txt $(SYSTEM) | $(PY)
 	$(PY) -m pip install -q --no-cache-dir uv==0.13.15

@@ -12,6 +12,7 @@ from typing import Any
 
 import torch
 
+from abot.policy import parallel
 from abot.policy.config import TrainConfig, to_dict
 from abot.policy.data import Data
 from abot.policy.model import POLICY_FILE, AMLPolicy
@@ -52,7 +53,7 @@ def _random_states(gen: torch.Generator, device: torch.device) -> dict[str, Any]
 
 def restore_random_states(folder: Path, gen: torch.Generator, device: torch.device) -> None:
     """Sets this rank's random states, and ``gen``'s, to those a checkpoint saved for it."""
-    rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+    rank = parallel.rank()
     path = folder / f"rng_rank{rank}.pt"
     if not path.is_file() and rank == 0 and (folder / "optimizer.pt").is_file():
         path = folder / "optimizer.pt"  # written before the states moved to one file per rank
@@ -87,21 +88,19 @@ def save_checkpoint(
     that a resumed run draws every rank's noise where it left off. Under FSDP the weights,
     optimiser state and EMA are sharded (``parallel.save_sharded``) and the gathered weights
     and EMA are saved as a policy too, so inference needs no process group."""
-    from abot.policy import parallel
-
-    rank = torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+    rank = parallel.rank()
     final = out / CHECKPOINTS / f"step_{step:07d}"
     tmp = final.with_name(final.name + ".partial")
     if rank == 0:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
-    _barrier()
+    parallel.barrier()
     torch.save(_random_states(gen, device), tmp / f"rng_rank{rank}.pt")
     if sharded:
         parallel.save_sharded(tmp, model, opt, ema)
         weights = parallel.full_state(model)
         averaged = {k: parallel.full(v) for k, v in ema.items()} if ema is not None else None
-    _barrier()  # every shard and random state is on disk
+    parallel.barrier()  # every shard and random state is on disk
     if rank == 0:
         mode = (data.ds.mode, data.ds.level)
         if sharded:
@@ -110,10 +109,5 @@ def save_checkpoint(
             model.save_pretrained(tmp, cfg.data.path, mode, ema)
             torch.save({"optimizer": opt.state_dict()}, tmp / "optimizer.pt")
         _finish(out, tmp, final, step, loader, cfg, keep)
-    _barrier()
+    parallel.barrier()
     return final
-
-
-def _barrier() -> None:
-    if torch.distributed.is_initialized():
-        torch.distributed.barrier()

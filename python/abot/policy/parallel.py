@@ -22,6 +22,17 @@ from torch import nn
 DCP = "dcp"
 
 
+def rank() -> int:
+    """This process's rank under torchrun, 0 without a process group."""
+    return torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
+
+
+def barrier() -> None:
+    """Waits for every rank (nothing to wait for without a process group)."""
+    if torch.distributed.is_initialized():
+        torch.distributed.barrier()
+
+
 def shard_units(model: nn.Module) -> list[nn.Module]:
     """The blocks FSDP shards one by one: VLM decoder layers, vision blocks, DiT blocks."""
     from abot.policy.dit import ActionExpert

@@ -85,7 +85,7 @@ def _fast_tokenizer(cfg: TrainConfig, data: Data, out: Path) -> tuple[Any, int]:
     from abot_core.fast import FastTokenizer
 
     path = out / "fast_tokenizer"
-    if not (path / "tokenizer.json").is_file() and _rank() == 0:
+    if not (path / "tokenizer.json").is_file() and parallel.rank() == 0:
         rng = np.random.default_rng(cfg.seed)
         keep = np.setdiff1d(np.arange(len(data.ds)), data.val_frames)
         idx = rng.choice(keep, size=min(5000, len(keep)), replace=False)
@@ -96,18 +96,9 @@ def _fast_tokenizer(cfg: TrainConfig, data: Data, out: Path) -> tuple[Any, int]:
         tok.save(path)
         longest = max(len(t) for t in tok.encode(chunks))
         (path / "abot_longest.json").write_text(json.dumps({"longest": longest}))
-    _barrier()
+    parallel.barrier()
     longest = json.loads((path / "abot_longest.json").read_text())["longest"]
     return FastTokenizer.load(path), int(longest)
-
-
-def _rank() -> int:
-    return torch.distributed.get_rank() if torch.distributed.is_initialized() else 0
-
-
-def _barrier() -> None:
-    if torch.distributed.is_initialized():
-        torch.distributed.barrier()
 
 
 def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -138,7 +129,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(to_dict(cfg), indent=1))
-    _barrier()
+    parallel.barrier()
     pcfg = replace(
         cfg.policy,
         cameras=data.cameras,
@@ -346,7 +337,7 @@ def run(cfg: TrainConfig) -> tuple[Path, AMLPolicy]:
         bar.close()
     if metrics is not None:
         metrics.close()
-    _barrier()
+    parallel.barrier()
     if last is None:
         last = latest_checkpoint(out)
     assert last is not None
@@ -400,7 +391,7 @@ def _unsharded(
         if ema is not None
         else parallel.full_state(model)
     )
-    if _rank() != 0:
+    if parallel.rank() != 0:
         return None
     plain = AMLPolicy(pcfg)
     plain.load_state_dict(weights)
